@@ -1,8 +1,10 @@
-"""`tdoa evaluate --jobs 2` stops at once on a signal and its workers die with it.
+"""`tdoa evaluate --jobs 2` (and `--workers 2`, Dask) stops at once on a signal; its workers die with it.
 
 A signal to the parent (SIGTERM, SIGHUP) or Ctrl-C to the whole process group (SIGINT) cancels
 the pending deployments, ends the worker processes and exits with the signal's code and one
-line; a parent killed outright (SIGKILL) takes its workers with it (``PR_SET_PDEATHSIG``).
+line; a parent killed outright (SIGKILL) takes its workers with it (``PR_SET_PDEATHSIG``). On a
+local Dask cluster (``--workers 2``, the ``dask`` extra) Ctrl-C to the group and SIGTERM give the
+same one line: the workers never see Ctrl-C (they are born with it blocked) and print nothing.
 
 Synchronised by observing /proc: the signal is sent once the worker processes exist, while the
 default study (three scenarios, K 2-15, 1000 runs: well over 30 s) still runs. The polling loops
@@ -65,15 +67,20 @@ def _alive(pid: int, start: int) -> bool:
     return st is not None and st[2] == start and st[0] not in ("Z", "X")
 
 
-def _start_study(tmp_path: Path) -> tuple[subprocess.Popen[bytes], dict[int, tuple[int, str]]]:
-    """Start the default study with two worker processes; return it once both workers exist."""
+def _start_study(
+    tmp_path: Path, pool: str = "--jobs"
+) -> tuple[subprocess.Popen[bytes], dict[int, tuple[int, str]]]:
+    """Start the default study with two worker processes; return it once both workers exist.
+
+    ``pool`` is ``--jobs`` (the local process pool) or ``--workers`` (a local Dask cluster).
+    """
     proc = subprocess.Popen(
         [
             sys.executable,
             "-m",
             "tdoa_cli",
             "evaluate",
-            "--jobs",
+            pool,
             "2",
             "--format",
             "csv",
@@ -144,6 +151,36 @@ def test_signal_stops_evaluate_and_its_workers(
     assert out == b""
     assert _wait_ended(kids) == []
     assert sorted(p.name for p in tmp_path.iterdir()) == []  # no output, no temporary left
+
+
+@pytest.mark.parametrize(
+    ("sig", "group", "code", "line"),
+    [
+        (signal.SIGTERM, False, 143, "tdoa: terminated (SIGTERM)"),
+        (signal.SIGINT, True, 130, "tdoa: interrupted"),  # Ctrl-C: the whole group
+    ],
+    ids=["SIGTERM-parent", "SIGINT-group"],
+)
+def test_signal_stops_evaluate_on_a_local_dask_cluster(
+    tmp_path: Path, sig: signal.Signals, group: bool, code: int, line: str
+) -> None:
+    pytest.importorskip("distributed")
+    proc, kids = _start_study(tmp_path, "--workers")
+    if group:
+        os.killpg(proc.pid, sig)
+    else:
+        os.kill(proc.pid, sig)
+    try:
+        out, err = proc.communicate(timeout=_HANG_GUARD_S)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail(f"tdoa evaluate --workers 2 did not stop on {sig.name}")
+    assert proc.returncode == code
+    assert err.decode().splitlines() == [line]  # no worker traceback, no Dask log
+    assert out == b""
+    assert _wait_ended(kids) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 
 def test_workers_die_with_a_killed_parent(tmp_path: Path) -> None:

@@ -15,6 +15,7 @@ back as values, so that one bad file does not cancel the others.
 from __future__ import annotations
 
 import contextlib
+import logging
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any, TypeVar
 
@@ -49,6 +50,39 @@ def check_cluster_options(scheduler: str | None, workers: int | None) -> None:
 
 def _worker_version() -> str:
     return __version__
+
+
+@contextlib.contextmanager
+def _sigint_blocked() -> Iterator[None]:
+    """Block SIGINT in this thread while the local cluster starts its threads and workers.
+
+    A terminal sends Ctrl-C to the whole process group. The cluster's event-loop thread is
+    created here and inherits the block; the worker processes it spawns inherit it too (a
+    blocked mask survives ``fork`` and ``exec``), so Ctrl-C never reaches a worker: the parent
+    alone handles it and shuts the cluster down, and the user sees one line instead of a
+    traceback per worker. A Ctrl-C arriving during the start-up stays pending and is handled
+    as soon as the block is lifted, so it is never lost. SIGTERM and SIGHUP are not blocked:
+    they end a worker silently by their default action.
+    """
+    import signal
+    import threading
+
+    if not hasattr(signal, "pthread_sigmask") or (
+        threading.current_thread() is not threading.main_thread()
+    ):
+        yield  # pragma: no cover - Windows, or a caller in another thread
+        return
+    from multiprocessing import resource_tracker
+
+    # multiprocessing starts its resource tracker with SIGINT blocked and then *unblocks* it in
+    # the calling thread; started here first, before the block, it is not started again in the
+    # cluster's thread, whose inherited block therefore holds for the workers it spawns
+    resource_tracker.ensure_running()
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 @contextlib.contextmanager
@@ -94,14 +128,18 @@ def dask_client(scheduler: str | None, workers: int | None) -> Iterator[Any]:
                     option="scheduler",
                 )
         else:
-            cluster = stack.enter_context(
-                LocalCluster(
-                    n_workers=workers,
-                    threads_per_worker=1,
-                    processes=True,
-                    dashboard_address="127.0.0.1:0",  # no fixed port (8787 may be taken)
+            with _sigint_blocked():
+                cluster = stack.enter_context(
+                    LocalCluster(
+                        n_workers=workers,
+                        threads_per_worker=1,
+                        processes=True,
+                        dashboard_address="127.0.0.1:0",  # no fixed port (8787 may be taken)
+                        # Dask's own log on stderr only for errors: warnings such as a task
+                        # cancelled by a shut-down after Ctrl-C are not the user's concern
+                        silence_logs=logging.ERROR,
+                    )
                 )
-            )
             client = stack.enter_context(Client(cluster))
         yield client
 

@@ -1173,6 +1173,12 @@ def _pool_results(
         # workers (and the pool's threads) inherit the block: a signal meant for the parent
         # reaches its main thread, and a worker never sees Ctrl-C before it ignores it; a
         # signal arriving meanwhile stays pending and is handled right after
+        if blocking:
+            # multiprocessing's resource tracker, started by the first spawn, would unblock
+            # SIGINT and SIGTERM in this thread; started now, before the block, it is not
+            from multiprocessing import resource_tracker
+
+            resource_tracker.ensure_running()
         old = signal.pthread_sigmask(signal.SIG_BLOCK, _POOL_STOP_SIGNALS) if blocking else None
         try:
             pending = {pool.submit(_run_deployment, cfg, d) for d in range(n_dep)}
