@@ -14,6 +14,7 @@ only observe; their generous bound turns a hang into a failure and never decides
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -21,6 +22,7 @@ import time
 from pathlib import Path
 
 import pytest
+from mcap.reader import make_reader
 
 pytestmark = [
     pytest.mark.skipif(
@@ -192,3 +194,78 @@ def test_workers_die_with_a_killed_parent(tmp_path: Path) -> None:
     left = _wait_ended(workers)
     proc.communicate()
     assert left == []
+
+
+@pytest.fixture(scope="module")
+def three_logs(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """Three copies of one simulated log, each long enough that its denoise outlasts the signal."""
+    folder = tmp_path_factory.mktemp("logs")
+    first = folder / "a.mcap"
+    subprocess.run(
+        [sys.executable, "-m", "tdoa_cli", "simulate", "--windows", "4000", "-o", str(first)],
+        check=True,
+        capture_output=True,
+    )
+    for name in ("b.mcap", "c.mcap"):
+        shutil.copy(first, folder / name)
+    return [folder / n for n in ("a.mcap", "b.mcap", "c.mcap")]
+
+
+@pytest.mark.parametrize(
+    ("sig", "group", "code", "line"),
+    [
+        (signal.SIGTERM, False, 143, "tdoa: terminated (SIGTERM)"),
+        (signal.SIGINT, True, 130, "tdoa: interrupted"),
+    ],
+    ids=["SIGTERM-parent", "SIGINT-group"],
+)
+def test_signal_stops_many_logs_denoise_on_a_local_dask_cluster(
+    tmp_path: Path,
+    three_logs: list[Path],
+    sig: signal.Signals,
+    group: bool,
+    code: int,
+    line: str,
+) -> None:
+    """The workers are stopped mid-file and remove their ``.part`` files; committed files stay."""
+    pytest.importorskip("distributed")
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tdoa_cli", "denoise", *map(str, three_logs), "-f", "ages"]
+        + ["-o", str(out_dir), "--workers", "2"],
+        cwd=tmp_path,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
+    )
+    deadline = time.monotonic() + _HANG_GUARD_S
+    # synchronisation point: a worker is writing a file (its temporary exists)
+    while not any(p.name.endswith(".part") for p in out_dir.iterdir()):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            _, err = proc.communicate()
+            pytest.fail(f"no worker started writing (exit {proc.returncode}): {err.decode()!r}")
+        time.sleep(_POLL_S)
+    kids = _children(proc.pid)
+    assert proc.poll() is None, "the run ended before the signal: the logs must be longer"
+    if group:
+        os.killpg(proc.pid, sig)
+    else:
+        os.kill(proc.pid, sig)
+    try:
+        out, err = proc.communicate(timeout=_HANG_GUARD_S)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail(f"tdoa denoise --workers 2 did not stop on {sig.name}")
+    assert proc.returncode == code
+    assert err.decode().splitlines() == [line]
+    assert out == b""
+    assert _wait_ended(kids) == []
+    left = sorted(p.name for p in out_dir.iterdir())
+    assert [n for n in left if not n.endswith(".mcap")] == []  # no temporary left
+    for name in left:  # a file committed before the signal is whole
+        with (out_dir / name).open("rb") as fh:
+            assert sum(1 for _ in make_reader(fh).iter_messages()) > 0

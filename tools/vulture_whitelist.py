@@ -12,6 +12,9 @@ _.readinto  # io.RawIOBase protocol of logio._HashingReader
 _.on_broken_pipe  # rich.console.Console hook (cli.render)
 exc_type  # __exit__ signature
 tb  # __exit__ signature
+_.setup  # distributed.WorkerPlugin hook (analysis.cluster), called as setup(worker=...)
+_.teardown  # distributed.WorkerPlugin hook (analysis.cluster), called as teardown(worker=...)
+worker  # the WorkerPlugin hooks' keyword argument
 
 # library API used by the tests, the benchmarks and documented in docs/
 posterior_crb  # estimation.track, tests/test_track.py, docs/tracking.md

@@ -85,6 +85,41 @@ def _sigint_blocked() -> Iterator[None]:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
+def _temporaries_plugin() -> Any:
+    """Return a Dask worker plugin by which a worker that is shut down removes its temporaries.
+
+    A task writes its output to a ``.tdoa-*.part`` file and renames it at the end. A shut-down
+    (the command stopped by Ctrl-C, SIGTERM or SIGHUP) ends a worker mid-task without running
+    the task's clean-up, so the worker removes what its tasks left: on a graceful close (the
+    plugin's ``teardown``) and on SIGTERM, which the nanny sends to a worker that does not close
+    in time. Only files this process created and has not committed are touched
+    (:func:`tdoa_cli.io.textout.remove_temporaries`).
+    """
+    import os
+    import signal
+    import threading
+
+    from distributed import WorkerPlugin
+
+    from tdoa_cli.io.textout import remove_temporaries
+
+    def _on_sigterm(signum: int, frame: object) -> None:
+        remove_temporaries()
+        os._exit(128 + signum)
+
+    class RemoveTemporaries(WorkerPlugin):
+        name = "tdoa-remove-temporaries"
+
+        def setup(self, worker: Any) -> None:
+            if threading.current_thread() is threading.main_thread():
+                signal.signal(signal.SIGTERM, _on_sigterm)
+
+        def teardown(self, worker: Any) -> None:
+            remove_temporaries()
+
+    return RemoveTemporaries()
+
+
 @contextlib.contextmanager
 def dask_client(scheduler: str | None, workers: int | None) -> Iterator[Any]:
     """Yield a ``dask.distributed.Client`` of the cluster at ``scheduler`` or a local one.
@@ -135,12 +170,14 @@ def dask_client(scheduler: str | None, workers: int | None) -> Iterator[Any]:
                         threads_per_worker=1,
                         processes=True,
                         dashboard_address="127.0.0.1:0",  # no fixed port (8787 may be taken)
-                        # Dask's own log on stderr only for errors: warnings such as a task
-                        # cancelled by a shut-down after Ctrl-C are not the user's concern
-                        silence_logs=logging.ERROR,
+                        # no Dask log on stderr: a shut-down after Ctrl-C cancels running
+                        # tasks and breaks heartbeats, which Dask reports as warnings and
+                        # errors; a task's own failure still reaches the caller as its result
+                        silence_logs=logging.CRITICAL,
                     )
                 )
             client = stack.enter_context(Client(cluster))
+            client.register_plugin(_temporaries_plugin())
         yield client
 
 
