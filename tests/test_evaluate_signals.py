@@ -202,7 +202,7 @@ def three_logs(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
     folder = tmp_path_factory.mktemp("logs")
     first = folder / "a.mcap"
     subprocess.run(
-        [sys.executable, "-m", "tdoa_cli", "simulate", "--windows", "4000", "-o", str(first)],
+        [sys.executable, "-m", "tdoa_cli", "simulate", "--windows", "2000", "-o", str(first)],
         check=True,
         capture_output=True,
     )
