@@ -82,3 +82,17 @@ def _no_terminal_width(monkeypatch: pytest.MonkeyPatch) -> None:
     """Tables off a terminal follow ``COLUMNS`` when it is set; a shell's COLUMNS must not
     narrow the tables tests read (tests of the narrow layout set it themselves)."""
     monkeypatch.delenv("COLUMNS", raising=False)
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Give SIGINT its default action when the suite was started with it ignored.
+
+    A shell without job control starts a background command (``pytest ... &``, a CI step run
+    that way) with SIGINT ignored, and the tests' children inherit that: the tests that send
+    Ctrl-C to a ``tdoa`` process would see it ignored (which is right for ``tdoa``: it keeps
+    an ignored SIGINT ignored) and fail for a reason outside the code under test.
+    """
+    import signal
+
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)

@@ -1498,6 +1498,10 @@ def main(argv: list[str] | None = None) -> int:
         help="runs of each concurrency and signal scenario [default: 3]",
     )
     args = ap.parse_args(argv)
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        # started in the background by a shell without job control: the signal family's
+        # children would inherit the ignored SIGINT (and rightly keep ignoring it)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     res = run_campaign(
         seed=args.seed,
         quick=args.quick,
