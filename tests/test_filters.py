@@ -741,6 +741,47 @@ def _impulse_weights_one_run_each(chain, var, valid, t) -> F:
     "chain",
     [
         [("es", {})],
+        [("es", {"alpha": 1.0})],
+        [("es", {"alpha": 0.05})],
+        [("ages", {})],
+        [("ages", {"alpha": 1.0})],
+        [("kalman", {})],
+        [("kalman", {"q": 0.0, "sigma_v0_mps": 3.0})],
+        [("savgol", {})],
+        [("savgol", {"order": 1, "window": 3})],
+        [("savgol", {"order": 3, "window": 0})],
+        [("wls-trend", {"window": 4})],
+        [("wls-trend", {})],
+    ],
+)
+@pytest.mark.parametrize("k", [1, 2, 15])
+def test_direct_latest_weights_are_the_impulse_responses_bit_for_bit(chain, k) -> None:
+    """The one-stage chains with a direct form of their weights (all impulses at once, the
+    value-independent parts once per window) give K separate runs of the public chain exactly,
+    for one, two and fifteen instances, with leading instances masked and missing values."""
+    from tdoa_cli.estimation import filters
+
+    assert chain[0][0] in filters._IMPULSE_RESPONSES
+    rng = np.random.default_rng(1700 + k)
+    b, n = 60, 5
+    var = rng.uniform(0.1, 2.0, (b, k, n))
+    valid = rng.uniform(size=(b, k, n)) > 0.15
+    for i in range(b // 2):  # shorter windows, as the study's mask_leading_instances makes them
+        valid[i, : i % k, :] = False
+    valid[-3:] = False
+    valid[-6:-3, -1, :] = False
+    t = np.cumsum(rng.uniform(0.005, 0.04, (b, k)), axis=1)
+    t = t - t[:, -1:]
+    got = filters.latest_weights(chain, var, valid, t)
+    want = _impulse_weights_one_run_each(chain, var, valid, t)
+    assert np.array_equal(got, want, equal_nan=True)
+    assert np.isnan(got[-3:]).all()
+
+
+@pytest.mark.parametrize(
+    "chain",
+    [
+        [("es", {})],
         [("des", {})],
         [("savgol", {})],
         [("savgol", {"order": 3, "window": 5})],

@@ -445,6 +445,11 @@ def latest_weights(
     raw_ok = np.asarray(valid, dtype=bool)
     # checked once for the whole batch; impulse values are finite, so ok is valid itself
     _, r, ok, t = _validate(np.zeros(np.shape(raw_ok)), var, raw_ok, t_s, need_var=need_var)
+    if len(chain) == 1 and chain[0][0] in _IMPULSE_RESPONSES:
+        try:
+            return _direct_latest_weights(chain[0][0], all_params[0], r, ok, t)
+        except np.linalg.LinAlgError:  # a singular fit: the impulse rows, as below
+            pass
     b, kk, n = ok.shape
     w = np.zeros((b, kk, n))
     has = np.zeros((b, n), dtype=bool)
@@ -465,6 +470,214 @@ def latest_weights(
         sel = last_row[lo : lo + per]
         has[bi[sel]] = got[sel]
     return np.where(has[:, None, :], np.where(ok, w, 0.0), np.nan)
+
+
+def _direct_latest_weights(
+    name: str, params: Mapping[str, object], r: FloatArray, ok: BoolArray, t: FloatArray
+) -> FloatArray:
+    """:func:`latest_weights` of the one-stage chain ``name``, from :data:`_IMPULSE_RESPONSES`.
+
+    ``r, ok, t`` as :func:`_validate` returns them. The same values as the impulse rows, bit for
+    bit: the response function runs the filter's own arithmetic on every impulse at once, with
+    the parts that do not depend on the values (gains, variances, normalisers) computed once per
+    window instead of once per impulse row.
+    """
+    stage_var = np.where(ok, np.maximum(r, MIN_VARIANCE_M2), 1.0)  # as _run_stages' first stage
+    vals, got = _IMPULSE_RESPONSES[name](stage_var, ok, t, **params)
+    w = np.where(got, vals, 0.0)
+    # the validity of the latest output: that of the window's last impulse row (its latest
+    # measured instance); a window without any measurement has none
+    inst: BoolArray = np.asarray(ok.any(axis=2), dtype=bool)
+    kk = ok.shape[1]
+    last_j = kk - 1 - np.argmax(inst[:, ::-1], axis=1)
+    any_inst: BoolArray = np.asarray(inst.any(axis=1), dtype=bool)
+    has = got[np.arange(ok.shape[0]), last_j, :] & any_inst[:, None]
+    return np.where(has[:, None, :], np.where(ok, w, 0.0), np.nan)
+
+
+def _es_impulses(ok: BoolArray, alpha: float, upto: int) -> tuple[FloatArray, BoolArray]:
+    """Return the ``es`` outputs at instance ``upto`` of every unit impulse ``[B, K, N]``.
+
+    Entry ``[b, j, n]`` is what :func:`_weighted_mean_recursive` (weights one) returns at
+    ``upto`` for window ``b`` whose only non-zero value is 1 at ``(j, n)`` (zero for ``j >
+    upto``), NaN where it has no estimate; with the estimate's validity ``[B, 1, N]``. The
+    recursion's numerator of impulse ``j`` is 0 before ``j``, ``1 * 1`` at ``j`` and is then
+    multiplied by the same decay factors as the window's denominator, in the same order.
+    """
+    b, kk, n = ok.shape
+    num = np.zeros((b, kk, n))
+    den = np.zeros((b, n))
+    last = np.full((b, n), -1)
+    powers = alpha ** np.arange(kk + 1, dtype=np.float64)
+    for k in range(upto + 1):
+        v = ok[:, k, :]
+        wk = np.where(v, 1.0, 0.0)
+        if alpha != 1.0:
+            fac = np.where(v, powers[k - last], 1.0)
+            num[:, :k, :] *= fac[:, None, :]
+            den = fac * den + wk
+        else:
+            den = 1.0 * den + wk
+        num[:, k, :] = 0.0 + wk * 1.0
+        last = np.where(v, k, last)
+    good = den > 0
+    out = np.where(good[:, None, :], num / np.where(good, den, 1.0)[:, None, :], np.nan)
+    return out, good[:, None, :]
+
+
+def _es_response(
+    r: FloatArray, ok: BoolArray, t: FloatArray, *, alpha: float
+) -> tuple[FloatArray, BoolArray]:
+    """Latest ``es`` output of every unit impulse, and whether it is valid (see :func:`_f_es`)."""
+    out, good = _es_impulses(ok, alpha, ok.shape[1] - 1)
+    return out, good & np.isfinite(out)
+
+
+def _ages_response(
+    r: FloatArray, ok: BoolArray, t: FloatArray, *, alpha: float
+) -> tuple[FloatArray, BoolArray]:
+    """Latest ``ages`` output of every unit impulse (:func:`_ages_core`, ``printed=False``)."""
+    b, kk, n = ok.shape
+    x = np.zeros((b, kk, n))
+    x[:, -1, :] = np.where(ok[:, -1, :], 1.0, 0.0)  # the impulse value at the latest instance
+    v = ok[:, -1:, :]
+    if kk == 1:
+        out = np.where(v, x, np.nan)
+        return out, v & np.isfinite(out)
+    x_pre, _ = _es_impulses(ok, alpha, kk - 2)
+    m = ok[:, :-1, :].sum(axis=1, keepdims=True)  # cnt[:, k - 1]
+    has_prev = m > 0
+    m_safe = np.maximum(m, 1)
+    p_pre = np.cumsum(np.where(ok, r, 0.0), axis=1)[:, -2:-1, :] / m_safe
+    gain = p_pre / (p_pre + r[:, -1:, :])
+    x_cur = x_pre + gain * (x - x_pre)
+    est = np.where(v & has_prev, x_cur, np.where(v, x, x_pre))
+    good = v | has_prev
+    out = np.where(good, est, np.nan)
+    return out, good & np.isfinite(out)
+
+
+def _kalman_response(
+    r: FloatArray, ok: BoolArray, t: FloatArray, *, q: float, sigma_v0_mps: float
+) -> tuple[FloatArray, BoolArray]:
+    """Latest ``kalman`` output of every unit impulse (see :func:`_f_kalman`).
+
+    The covariances and gains do not depend on the values: they run once per window, the two
+    states once per impulse (impulse ``j``'s states are exactly zero before ``j``).
+    """
+    b, kk, n = ok.shape
+    x0 = np.zeros((b, kk, n))
+    x1 = np.zeros((b, kk, n))
+    p00 = np.ones((b, n))
+    p01 = np.zeros((b, n))
+    p11 = np.ones((b, n))
+    init = np.zeros((b, n), dtype=bool)
+    v0 = sigma_v0_mps**2
+    for k in range(kk):
+        s0, s1 = x0[:, : k + 1, :], x1[:, : k + 1, :]
+        if k > 0:
+            dt = (t[:, k] - t[:, k - 1])[:, None]
+            s0 = s0 + dt[:, :, None] * s1
+            p00 = p00 + 2.0 * dt * p01 + dt * dt * p11 + q * dt**3 / 3.0
+            p01 = p01 + dt * p11 + q * dt**2 / 2.0
+            p11 = p11 + q * dt
+        v = ok[:, k, :]
+        z = np.zeros((b, k + 1, n))
+        z[:, k, :] = np.where(v, 1.0, 0.0)
+        rk = r[:, k, :]
+        upd = (v & init)[:, None, :]
+        s = p00 + rk
+        k0 = p00 / s
+        k1 = p01 / s
+        innov = z - s0
+        u_x0 = s0 + k0[:, None, :] * innov
+        u_x1 = s1 + k1[:, None, :] * innov
+        u_p00 = (1.0 - k0) * p00
+        u_p01 = (1.0 - k0) * p01
+        u_p11 = p11 - k1 * p01
+        start = v & ~init
+        st = start[:, None, :]
+        x0[:, : k + 1, :] = np.where(st, z, np.where(upd, u_x0, s0))
+        x1[:, : k + 1, :] = np.where(st, 0.0, np.where(upd, u_x1, s1))
+        p00 = np.where(start, rk, np.where(v & init, u_p00, p00))
+        p01 = np.where(start, 0.0, np.where(v & init, u_p01, p01))
+        p11 = np.where(start, v0, np.where(v & init, u_p11, p11))
+        init = init | v
+    out = np.where(init[:, None, :], x0, np.nan)
+    return out, init[:, None, :] & np.isfinite(out)
+
+
+def _poly_latest_response(
+    w: FloatArray, ok: BoolArray, t: FloatArray, *, order: int, window: int
+) -> tuple[FloatArray, BoolArray]:
+    """Latest end-point fit of every unit impulse (:func:`_poly_endpoint_fit`, ``latest_only``).
+
+    The basis, the moments and the orders depend on the times and the validity only: they are
+    built once per window; each impulse ``(j, n)`` then solves the same normal equations as its
+    own run, with the right-hand side ``w_j phi_j`` (the one non-zero term of its moment sum),
+    one solve per measured impulse instead of one per impulse row and order. Raises
+    :class:`numpy.linalg.LinAlgError` where a matrix is singular (the caller then runs the
+    impulse rows, whose least-squares fallback depends on the batch).
+    """
+    b, kk, n = ok.shape
+    k = kk - 1
+    lo = _window_start(k, window)
+    sl = slice(lo, k + 1)
+    tau = t[:, sl] - t[:, k : k + 1]  # [B, L], <= 0
+    span = -tau[:, :1]
+    span = np.where(span > 0, span, 1.0)
+    u = 1.0 + 2.0 * tau / span
+    ww = np.where(ok[:, sl, :], w[:, sl, :], 0.0)  # [B, L, N]
+    count = ok[:, sl, :].sum(axis=1)  # [B, N]
+    p_eff = np.minimum(order, count - 1)
+    top = min(order, k - lo)
+    phi = _leg.legvander(u, top)  # [B, L, m]
+    m = top + 1
+    outer = (phi[:, :, :, None] * phi[:, :, None, :]).reshape(b, -1, m * m)
+    mom = np.matmul(ww.transpose(0, 2, 1), outer).reshape(b, n, m, m)
+    good = count > 0
+    # an impulse on a gNB's unmeasured entry has a zero right-hand side: estimate 0
+    est = np.where(good[:, None, :], 0.0, np.nan) * np.ones((1, k + 1 - lo, 1))
+    okw = ok[:, sl, :]
+    for p in range(top + 1):
+        sel = p_eff == p
+        if not sel.any():
+            continue
+        eb, el, en = np.nonzero(okw & sel[:, None, :])
+        mat = mom[eb, en, : p + 1, : p + 1]
+        rhs = (ww[eb, el, en] * 1.0)[:, None] * phi[eb, el, : p + 1]
+        coef = np.linalg.solve(mat, rhs[..., None])[..., 0]
+        est[eb, el, en] = coef.sum(axis=-1)
+    out = np.zeros((b, kk, n))  # impulses before the window: a zero estimate
+    out[:, sl, :] = est
+    out = np.where(good[:, None, :], out, np.nan)
+    return out, good[:, None, :] & np.isfinite(out)
+
+
+def _savgol_response(
+    r: FloatArray, ok: BoolArray, t: FloatArray, *, order: int, window: int
+) -> tuple[FloatArray, BoolArray]:
+    """Latest ``savgol`` output of every unit impulse (:func:`_f_savgol`)."""
+    return _poly_latest_response(np.ones_like(r), ok, t, order=order, window=window)
+
+
+def _wls_trend_response(
+    r: FloatArray, ok: BoolArray, t: FloatArray, *, window: int
+) -> tuple[FloatArray, BoolArray]:
+    """Latest ``wls-trend`` output of every unit impulse (:func:`_f_wls_trend`)."""
+    return _poly_latest_response(1.0 / r, ok, t, order=1, window=window)
+
+
+#: One-stage chains whose :func:`latest_weights` have a direct form (:func:`_direct_latest_weights`):
+#: filter name -> ``f(var, ok, t, **params) -> (latest output of every unit impulse [B, K, N],
+#: its validity)``, the same arithmetic as the filter's run on each impulse.
+_IMPULSE_RESPONSES: dict[str, Callable[..., tuple[FloatArray, BoolArray]]] = {
+    "es": _es_response,
+    "ages": _ages_response,
+    "kalman": _kalman_response,
+    "savgol": _savgol_response,
+    "wls-trend": _wls_trend_response,
+}
 
 
 def latest(out: FilterOutput) -> tuple[FloatArray, BoolArray]:

@@ -26,8 +26,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.signal import lfilter
-from scipy.special import ndtr
 
 from tdoa_cli.errors import ConfigError
 from tdoa_cli.model import lpp
@@ -52,6 +50,32 @@ __all__ = [
     "simulate",
     "validate_config",
 ]
+
+
+def _lfilter(
+    b: list[float], a: list[float], x: FloatArray, **kwargs: Any
+) -> tuple[FloatArray, FloatArray]:
+    """Return :func:`scipy.signal.lfilter` ``(y, zf)``, importing ``scipy.signal`` on first use.
+
+    The import costs about a second (``scipy.signal`` loads ``scipy.stats``, ``scipy.interpolate``
+    and rewrites hundreds of docstrings); a process that only configures studies (the parent of
+    ``tdoa evaluate``'s worker processes) never simulates and so never pays it.
+    """
+    from scipy.signal import lfilter as _scipy_lfilter
+
+    y, zf = _scipy_lfilter(b, a, x, **kwargs)
+    return np.asarray(y, dtype=np.float64), np.asarray(zf, dtype=np.float64)
+
+
+def _ndtr(z: FloatArray) -> FloatArray:
+    """Return :func:`scipy.special.ndtr` (the standard normal CDF), imported on first use.
+
+    Like :func:`_lfilter`: ``scipy.special`` takes about half a second to import.
+    """
+    from scipy.special import ndtr
+
+    return np.asarray(ndtr(z), dtype=np.float64)
+
 
 #: Occasions generated per internal block (fixed: results never depend on the caller's chunking).
 BLOCK_OCCASIONS = 2048
@@ -330,7 +354,7 @@ class _Generator:
         cfg, dt = self.cfg, self.dt
         phi = math.exp(-dt / cfg.accel_time_constant_s)
         gain = cfg.accel_sigma_mps2 * math.sqrt(1.0 - phi * phi)
-        acc, _ = lfilter([gain], [1.0, -phi], noise, axis=0, zi=(phi * acc0)[None, :])
+        acc, _ = _lfilter([gain], [1.0, -phi], noise, axis=0, zi=(phi * acc0)[None, :])
         acc = np.asarray(acc, dtype=np.float64)
         acc = np.concatenate([acc0[None, :], acc[:-1]], axis=0)  # a_0 is the state
         acc = np.clip(acc, -cfg.max_accel_mps2, cfg.max_accel_mps2)
@@ -338,7 +362,7 @@ class _Generator:
         lo = self.v0 * max(1.0 - 3.0 * cfg.speed_jitter, 0.0)
         hi = self.v0 * (1.0 + 3.0 * cfg.speed_jitter)
         drive = acc[:, 0] * dt + lam * self.v0
-        sp, _ = lfilter([1.0], [1.0, -(1.0 - lam)], drive, zi=[(1.0 - lam) * speed0])
+        sp, _ = _lfilter([1.0], [1.0, -(1.0 - lam)], drive, zi=[(1.0 - lam) * speed0])
         sp = np.clip(np.concatenate([[speed0], np.asarray(sp)[:-1]]), lo, hi)
         nxt_speed = float(np.clip((1.0 - lam) * sp[-1] + lam * self.v0 + acc[-1, 0] * dt, lo, hi))
         nxt_acc = np.clip(phi * acc[-1] + gain * noise[-1], -cfg.max_accel_mps2, cfg.max_accel_mps2)
@@ -455,7 +479,7 @@ class _Generator:
         eps = rng.standard_normal((m, state.shape[0]))
         if rho == 0.0:
             return eps, eps[-1]
-        z, _ = lfilter(
+        z, _ = _lfilter(
             [math.sqrt(1.0 - rho * rho)], [1.0, -rho], eps, axis=0, zi=(rho * state)[None, :]
         )
         z = np.asarray(z, dtype=np.float64)
@@ -476,7 +500,7 @@ class _Generator:
         h = cfg.altitude_m
         p_los = channel.los_probability(d2, h, low_altitude_los=cfg.low_altitude_los)
         z_los, self.z_los = self._ar1(self.rng_los, self.rho_los, self.z_los, m)
-        los = ndtr(z_los) < p_los
+        los = _ndtr(z_los) < p_los
         fc = cfg.carrier_frequency_hz
         if cfg.path_loss == "paper":
             pl = channel.path_loss_paper_db(d3, h, p_los, fc_hz=fc)
@@ -498,7 +522,7 @@ class _Generator:
                     self.rng_fade.standard_normal((d2.shape[1] * (1 + cfg.n_paths),))
                 )
             z_mp, self.z_mp = self._ar1(self.rng_fade, self.rho_mp, self.z_mp, m)
-            uniforms = np.minimum(ndtr(z_mp), np.nextafter(1.0, 0.0)).reshape(
+            uniforms = np.minimum(_ndtr(z_mp), np.nextafter(1.0, 0.0)).reshape(
                 (*d2.shape, 1 + cfg.n_paths)
             )
         # the multipath bias uses the same drawn paths as the gain (no extra draws)
