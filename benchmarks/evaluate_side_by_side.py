@@ -28,9 +28,17 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import REPO, WORK, check, emit, run_child
-from side_by_side import _best, _export
+from side_by_side import _export
 
 _VOLATILE = ('"elapsed_s":', '"command":')
+
+
+def _best(a: dict[str, float] | None, res: Any) -> dict[str, float]:
+    """The run of lower CPU time of ``a`` and ``res`` (wall, CPU, peak RSS)."""
+    now = {"wall_s": res.wall_s, "cpu_s": res.cpu_s, "max_rss_mib": res.max_rss_mib}
+    if a is None or now["cpu_s"] < a["cpu_s"]:
+        return now
+    return a
 
 
 def _stable_text(path: Path) -> str:

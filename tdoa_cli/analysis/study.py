@@ -988,11 +988,12 @@ def _run_batch(
         warnings.filterwarnings("ignore", "All-NaN slice", RuntimeWarning)
         prep = prepare(batch, dep, pc)
     out: dict[str, tuple[FloatArray, FloatArray]] = {}
-    base = run_chain(batch, dep, BASELINE, pc, prep)
+    # the study uses the positions only: no covariances (the same positions, less work)
+    base = run_chain(batch, dep, BASELINE, pc, prep, covariance=False)
     assert base.errors is not None
     out[BASELINE_ID] = (base.errors["err_3d_m"], base.errors["err_h_m"])
     for meth in methods:
-        res = run_chain(batch, dep, meth.chain, method_pc[meth.id], prep)
+        res = run_chain(batch, dep, meth.chain, method_pc[meth.id], prep, covariance=False)
         assert res.errors is not None
         out[meth.id] = (res.errors["err_3d_m"], res.errors["err_h_m"])
     if cfg.with_bounds:

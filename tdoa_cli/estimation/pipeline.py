@@ -630,11 +630,16 @@ def run_chain(
     cfg: PipelineConfig,
     prepared: Prepared | None = None,
     state: Any = None,
+    *,
+    covariance: bool = True,
 ) -> ChainResult:
     """Filter and solve every window of ``batch`` with ``chain``.
 
     ``state``: the :class:`tdoa_cli.estimation.track.TrackState` that carries a ``track`` or
-    ``smooth`` chain from batch to batch (None: this batch alone).
+    ``smooth`` chain from batch to batch (None: this batch alone). ``covariance=False``: the
+    caller needs no covariance (the study uses the positions only); the fixes'
+    ``covariance_m2`` is then NaN, and the terms only it needs (the filtered-error model's noise
+    and lag bias, the window's RTD share) are not computed. Positions and statuses are the same.
     """
     prep = prepared if prepared is not None else prepare(batch, dep, cfg)
     b, _, n = batch.shape
@@ -680,7 +685,7 @@ def run_chain(
             **cfg.geometry_kwargs(dep),
             **extra,
         )
-        if prep.rtd_var_m2 is not None:
+        if prep.rtd_var_m2 is not None and covariance:
             fixes.covariance_m2 = _with_window_offsets(batch, dep, cfg, prep, fixes)
         denoised = np.full((b, n), np.nan)
     else:
@@ -697,7 +702,7 @@ def run_chain(
             # with each pair's last valid variance and keeps the solver's covariance
             weight_var = _last_valid(prep.var_m2, prep.valid)
         else:
-            model = filtered_error_model(batch, dep, chain, cfg, prep, ok)
+            model = filtered_error_model(batch, dep, chain, cfg, prep, ok, noise_terms=covariance)
             weight_var = model.weight_var_m2
         fixes = robust.robust_solve(
             anchors,
@@ -713,9 +718,11 @@ def run_chain(
             **_solve_kwargs(cfg),
             **extra,
         )
-        if model is not None:
+        if model is not None and covariance:
             fixes.covariance_m2 = model.fix_covariance_m2(dep.positions_m, fixes, ok, batch)
         denoised = np.where(ok, denoised, np.nan)
+    if not covariance:
+        fixes.covariance_m2 = np.full_like(fixes.covariance_m2, np.nan)
     errors = None
     if batch.truth_pos_m is not None:
         errors = position_errors(fixes.position_m, batch.truth_pos_m[:, -1, :])
@@ -828,8 +835,14 @@ def filtered_error_model(
     cfg: PipelineConfig,
     prep: Prepared,
     ok: NDArray[np.bool_],
+    *,
+    noise_terms: bool = True,
 ) -> FilteredErrorModel:
-    """Return the :class:`FilteredErrorModel` of ``chain``'s latest estimates ``ok`` ``[B, N]``."""
+    """Return the :class:`FilteredErrorModel` of ``chain``'s latest estimates ``ok`` ``[B, N]``.
+
+    ``noise_terms=False``: only the solver's weights are needed; ``noise_var_m2`` and ``bias_m``
+    are then NaN (the lag bias, which only they use, is not estimated).
+    """
     b, _, n = batch.shape
     rows = np.arange(b)
     rstd = batch.kind == "rstd"
@@ -844,7 +857,10 @@ def filtered_error_model(
         w = np.where(np.isfinite(w), w, 0.0)
         var = np.where(prep.valid, prep.var_m2, 0.0)
         noise = np.einsum("bkn,bkn->bn", w * w, var)
-        bias, bias_var = _lag_bias_m(w, prep)
+        if noise_terms:
+            bias, bias_var = _lag_bias_m(w, prep)
+        else:
+            bias, bias_var = np.zeros((b, n)), np.zeros((b, n))
         if rstd:
             vref = prep.var_m2[rows, :, batch.ref]  # [B, K]
             per_n = np.einsum("bkn,bk->bn", w * w, np.where(np.isfinite(vref), vref, 0.0))
@@ -869,6 +885,8 @@ def filtered_error_model(
     noise = np.where(used, np.maximum(noise, MIN_VARIANCE_M2), np.nan)
     weight = np.where(used, np.maximum(weight, MIN_VARIANCE_M2), np.nan)
     bias = np.where(np.isfinite(bias), bias, 0.0)
+    if not noise_terms:
+        noise, bias = np.full((b, n), np.nan), np.full((b, n), np.nan)
     return FilteredErrorModel(noise, bias, weight, known)
 
 
