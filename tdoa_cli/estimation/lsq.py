@@ -249,9 +249,10 @@ def evaluate(
     if newton and prob.anchors_b is None:
         c = wr / np.maximum(d, 1e-12)
         sc = c.sum(axis=1)
+        cu = [c * ui for ui in u]  # c u_i u_j is (c u_i) u_j: the products shared by the pairs
         he = {}
         for i, j in _PAIRS:
-            cuu = (c * u[i] * u[j]).sum(axis=1)
+            cuu = (cu[i] * u[j]).sum(axis=1)
             he[(i, j)] = qe[(i, j)] + cuu - sc if i == j else qe[(i, j)] + cuu
         a = _prefer_pd(_assemble(he, prob.t, s, prob.prior), a, prob.vfix)
     g = np.empty((x.shape[0], s))
