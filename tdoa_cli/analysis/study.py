@@ -83,6 +83,7 @@ from tdoa_cli.estimation.pipeline import (
     position_bounds,
     prepare,
     run_chain,
+    run_snapshot_chains,
 )
 from tdoa_cli.estimation.solve import height_limits
 from tdoa_cli.estimation.window import SUGGESTED_VELOCITY_PRIOR_SIGMA_MPS
@@ -320,9 +321,7 @@ def parse_method(text: str, shared: Mapping[str, Any] | None = None) -> Method:
     head, _, rest = text.partition(":")
     if head.strip() in FLIGHT_ESTIMATORS:
         if "+" in text:
-            raise ConfigError(
-                f"--method {text}: {head.strip()} takes no filters; give it alone"
-            )
+            raise ConfigError(f"--method {text}: {head.strip()} takes no filters; give it alone")
         params = _parse_params(text, rest) if rest.strip() else {}
         if set(params) - {"model"}:
             raise ConfigError(
@@ -988,14 +987,20 @@ def _run_batch(
         warnings.filterwarnings("ignore", "All-NaN slice", RuntimeWarning)
         prep = prepare(batch, dep, pc)
     out: dict[str, tuple[FloatArray, FloatArray]] = {}
-    # the study uses the positions only: no covariances (the same positions, less work)
-    base = run_chain(batch, dep, BASELINE, pc, prep, covariance=False)
-    assert base.errors is not None
-    out[BASELINE_ID] = (base.errors["err_3d_m"], base.errors["err_h_m"])
-    for meth in methods:
-        res = run_chain(batch, dep, meth.chain, method_pc[meth.id], prep, covariance=False)
+    # the study uses the positions only: no covariances (the same positions, less work); the
+    # baseline and the snapshot methods of the study's own configuration share one solver call
+    shared = [m for m in methods if m.chain.estimator == "snapshot" and method_pc[m.id] is pc]
+    snap = run_snapshot_chains(
+        batch, dep, [BASELINE, *(m.chain for m in shared)], pc, prep, covariance=False
+    )
+    results = {BASELINE_ID: snap[0], **{m.id: r for m, r in zip(shared, snap[1:], strict=True)}}
+    for mid in (BASELINE_ID, *(m.id for m in methods)):
+        res = results.get(mid)
+        if res is None:
+            meth = next(m for m in methods if m.id == mid)
+            res = run_chain(batch, dep, meth.chain, method_pc[mid], prep, covariance=False)
         assert res.errors is not None
-        out[meth.id] = (res.errors["err_3d_m"], res.errors["err_h_m"])
+        out[mid] = (res.errors["err_3d_m"], res.errors["err_h_m"])
     if cfg.with_bounds:
         assert batch.truth_pos_m is not None
         lo, hi = height_limits(

@@ -689,44 +689,156 @@ def run_chain(
             fixes.covariance_m2 = _with_window_offsets(batch, dep, cfg, prep, fixes)
         denoised = np.full((b, n), np.nan)
     else:
-        args = (list(chain.filters), prep.meas_m, prep.filt_var_m2, prep.valid, prep.t_s)
-        if batch.kind == "pair":  # each pair's latest valid filtered value in the window
-            out = filters.apply_chain(*args)
-            denoised, ok = _last_valid(out.values, out.valid), np.any(out.valid, axis=1)
-        else:
-            denoised, ok = filters.latest_estimates(*args)
-        ok = ok & np.isfinite(denoised)
-        model = None
-        if batch.kind == "pair":
-            # the filtered-error model is built for per-anchor ranges: a pair chain is weighted
-            # with each pair's last valid variance and keeps the solver's covariance
-            weight_var = _last_valid(prep.var_m2, prep.valid)
-        else:
-            model = filtered_error_model(batch, dep, chain, cfg, prep, ok, noise_terms=covariance)
-            weight_var = model.weight_var_m2
-        fixes = robust.robust_solve(
-            anchors,
-            np.where(ok, denoised, np.nan),
-            weight_var,
-            ok,
-            kind=batch.kind,
-            robust=cfg.robust,
-            scale_known=prep.scale_known,
-            ref=batch.ref,
-            method=cfg.solver,
-            **cfg.geometry_kwargs(dep),
-            **_solve_kwargs(cfg),
-            **extra,
-        )
-        if model is not None and covariance:
-            fixes.covariance_m2 = model.fix_covariance_m2(dep.positions_m, fixes, ok, batch)
-        denoised = np.where(ok, denoised, np.nan)
+        inputs = _snapshot_inputs(batch, dep, chain, cfg, prep, covariance)
+        fixes = _snapshot_solve(batch, dep, cfg, prep, [inputs])
+        return _snapshot_result(batch, dep, chain, inputs, fixes, covariance)
     if not covariance:
         fixes.covariance_m2 = np.full_like(fixes.covariance_m2, np.nan)
     errors = None
     if batch.truth_pos_m is not None:
         errors = position_errors(fixes.position_m, batch.truth_pos_m[:, -1, :])
     return ChainResult(chain, fixes, denoised, errors)
+
+
+def run_snapshot_chains(
+    batch: WindowBatch,
+    dep: Deployment,
+    chains: Sequence[Chain],
+    cfg: PipelineConfig,
+    prepared: Prepared | None = None,
+    *,
+    covariance: bool = True,
+) -> list[ChainResult]:
+    """Return :func:`run_chain` of each snapshot chain of ``chains`` on ``batch``.
+
+    The chains' filters and error models run one by one; their fixes come from one solver call
+    over every chain's windows (``len(chains) x B`` windows), so the solver's fixed cost per
+    call and per iteration (most iterations run on a few unconverged windows) is paid once.
+    Every window is solved on its own, as in :func:`run_chain`; the only difference can be in
+    the last bit of a position, where numpy's summation order depends on the batch's shape.
+    Raises :class:`ConfigError` for a chain that is not a snapshot estimator.
+    """
+    for chain in chains:
+        if chain.estimator != "snapshot":
+            raise ConfigError(f"{chain.chain_id}: not a snapshot chain ({chain.estimator})")
+    prep = prepared if prepared is not None else prepare(batch, dep, cfg)
+    inputs = [_snapshot_inputs(batch, dep, chain, cfg, prep, covariance) for chain in chains]
+    if not inputs:
+        return []
+    fixes = _snapshot_solve(batch, dep, cfg, prep, inputs)
+    b = len(batch)
+    return [
+        _snapshot_result(
+            batch, dep, chain, inp, _fixes_rows(fixes, slice(i * b, (i + 1) * b)), covariance
+        )
+        for i, (chain, inp) in enumerate(zip(chains, inputs, strict=True))
+    ]
+
+
+@dataclass
+class _SnapshotInputs:
+    """What the snapshot solver gets from one chain: latest estimates ``[B, N]`` and weights."""
+
+    denoised: NDArray[np.float64]
+    ok: NDArray[np.bool_]
+    weight_var_m2: NDArray[np.float64]
+    model: FilteredErrorModel | None
+
+
+def _snapshot_inputs(
+    batch: WindowBatch,
+    dep: Deployment,
+    chain: Chain,
+    cfg: PipelineConfig,
+    prep: Prepared,
+    covariance: bool,
+) -> _SnapshotInputs:
+    """Filter ``batch`` with a snapshot ``chain``: its latest estimates and solver weights."""
+    args = (list(chain.filters), prep.meas_m, prep.filt_var_m2, prep.valid, prep.t_s)
+    if batch.kind == "pair":  # each pair's latest valid filtered value in the window
+        out = filters.apply_chain(*args)
+        denoised, ok = _last_valid(out.values, out.valid), np.any(out.valid, axis=1)
+    else:
+        denoised, ok = filters.latest_estimates(*args)
+    ok = ok & np.isfinite(denoised)
+    model = None
+    if batch.kind == "pair":
+        # the filtered-error model is built for per-anchor ranges: a pair chain is weighted
+        # with each pair's last valid variance and keeps the solver's covariance
+        weight_var = _last_valid(prep.var_m2, prep.valid)
+    else:
+        model = filtered_error_model(batch, dep, chain, cfg, prep, ok, noise_terms=covariance)
+        weight_var = model.weight_var_m2
+    return _SnapshotInputs(denoised, ok, weight_var, model)
+
+
+def _snapshot_solve(
+    batch: WindowBatch,
+    dep: Deployment,
+    cfg: PipelineConfig,
+    prep: Prepared,
+    inputs: Sequence[_SnapshotInputs],
+) -> Fixes:
+    """Solve the snapshot fixes of every chain's inputs in one call (chain after chain)."""
+    anchors, extra = column_anchors(batch, dep)
+    c, b = len(inputs), len(batch)
+    if c == 1:
+        inp = inputs[0]
+        meas, var, ok = np.where(inp.ok, inp.denoised, np.nan), inp.weight_var_m2, inp.ok
+        scale_known, ref = prep.scale_known, batch.ref
+    else:
+        meas = np.concatenate([np.where(i.ok, i.denoised, np.nan) for i in inputs])
+        var = np.concatenate([i.weight_var_m2 for i in inputs])
+        ok = np.concatenate([i.ok for i in inputs])
+        scale_known = np.tile(np.broadcast_to(np.asarray(prep.scale_known, dtype=bool), (b,)), c)
+        ref = np.tile(batch.ref, c)
+    return robust.robust_solve(
+        anchors,
+        meas,
+        var,
+        ok,
+        kind=batch.kind,
+        robust=cfg.robust,
+        scale_known=scale_known,
+        ref=ref,
+        method=cfg.solver,
+        **cfg.geometry_kwargs(dep),
+        **_solve_kwargs(cfg),
+        **extra,
+    )
+
+
+def _fixes_rows(fixes: Fixes, rows: slice) -> Fixes:
+    """Return the fixes of the windows ``rows`` (copies)."""
+    return Fixes(
+        position_m=fixes.position_m[rows].copy(),
+        covariance_m2=fixes.covariance_m2[rows].copy(),
+        residual_rms_m=fixes.residual_rms_m[rows].copy(),
+        iterations=fixes.iterations[rows].copy(),
+        status=fixes.status[rows].copy(),
+        n_used=fixes.n_used[rows].copy(),
+        velocity_mps=None if fixes.velocity_mps is None else fixes.velocity_mps[rows].copy(),
+        excluded=None if fixes.excluded is None else fixes.excluded[rows].copy(),
+    )
+
+
+def _snapshot_result(
+    batch: WindowBatch,
+    dep: Deployment,
+    chain: Chain,
+    inp: _SnapshotInputs,
+    fixes: Fixes,
+    covariance: bool,
+) -> ChainResult:
+    """Return the :class:`ChainResult` of a snapshot chain from its inputs and its fixes."""
+    if not covariance:
+        fixes.covariance_m2 = np.full_like(fixes.covariance_m2, np.nan)
+    elif inp.model is not None:
+        fixes.covariance_m2 = inp.model.fix_covariance_m2(dep.positions_m, fixes, inp.ok, batch)
+    errors = None
+    if batch.truth_pos_m is not None:
+        errors = position_errors(fixes.position_m, batch.truth_pos_m[:, -1, :])
+    return ChainResult(chain, fixes, np.where(inp.ok, inp.denoised, np.nan), errors)
 
 
 def tracker_solver_kwargs(dep: Deployment, cfg: PipelineConfig) -> dict[str, Any]:
