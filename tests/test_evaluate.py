@@ -133,6 +133,40 @@ def test_masking_leading_instances_equals_cutting_them(kind):
             np.testing.assert_allclose(b, a, rtol=1e-8, atol=1e-6, err_msg=f"{ch.chain_id} k={k}")
 
 
+@pytest.mark.parametrize("kind", ["toa", "rstd"])
+def test_snapshot_chains_in_one_solver_call_give_each_chains_fixes(kind):
+    """run_snapshot_chains (the study's path: the chains' windows stacked into one solver call)
+    gives every chain the statuses of its own run_chain and the same positions up to the
+    summation order (sub-nanometre); covariances are NaN when not asked for; a window chain
+    is refused."""
+    from tdoa_cli.estimation.pipeline import make_chain, run_snapshot_chains
+
+    cfg = small_config(kind=kind, runs=30, deployments=1, ks=(3,))
+    sim = Simulation(ev.sim_config(cfg, SC30, 0))
+    batch = next(iter(sim.batches(sim.n_windows)))
+    dep = sim.deployment
+    pc = PipelineConfig()
+    chains = [BASELINE, *(make_chain([(name, {})]) for name in ("es", "median", "ages", "kalman"))]
+    prep = prepare(batch, dep, pc)
+    got = run_snapshot_chains(batch, dep, chains, pc, prep)
+    bare = run_snapshot_chains(batch, dep, chains, pc, prep, covariance=False)
+    assert len(got) == len(chains)
+    for ch, res, res_bare in zip(chains, got, bare, strict=True):
+        want = run_chain(batch, dep, ch, pc, prep)
+        assert np.array_equal(res.fixes.status, want.fixes.status), ch.chain_id
+        np.testing.assert_allclose(
+            res.fixes.position_m, want.fixes.position_m, rtol=0, atol=1e-9, err_msg=ch.chain_id
+        )
+        np.testing.assert_allclose(
+            res.fixes.covariance_m2, want.fixes.covariance_m2, rtol=1e-6, atol=1e-12
+        )
+        assert np.array_equal(res.denoised_m, want.denoised_m, equal_nan=True)
+        assert np.array_equal(res_bare.fixes.status, res.fixes.status)
+        assert np.isnan(res_bare.fixes.covariance_m2).all()
+    with pytest.raises(ConfigError, match="not a snapshot chain"):
+        run_snapshot_chains(batch, dep, [make_chain([], estimator="window")], pc, prep)
+
+
 def test_concat_batches():
     cfg = small_config()
     sim = Simulation(ev.sim_config(cfg, SC30, 0))
