@@ -6,7 +6,9 @@ scenarios, with the Cramér-Rao bounds as reference lines.
 One library call, :func:`run_study`, does it all; ``tdoa evaluate`` parses options, calls it and
 renders the :class:`StudyResult`. Nothing here re-implements the science: windows come from
 :class:`tdoa_cli.sim.simulator.Simulation`, every method runs through
-:func:`tdoa_cli.estimation.pipeline.run_chain` (the code path of ``tdoa denoise``), bounds come
+:func:`tdoa_cli.estimation.pipeline.run_chain` (the code path of ``tdoa denoise``; the snapshot
+chains through :func:`~tdoa_cli.estimation.pipeline.run_snapshot_chains`, the same steps with
+one solver call for all of them), bounds come
 from :mod:`tdoa_cli.estimation.bounds`.
 
 Design (``docs/results.md`` documents it for users)
