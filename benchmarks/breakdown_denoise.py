@@ -8,8 +8,11 @@ what the callers do between yields is not separable, so ``read`` is the whole
 ``read_segments`` generator minus JSON decoding and batch assembly), ``json_decode``
 (``stream._json``), ``assemble`` (``WindowAssembler.add_window`` + ``flush``), ``pipeline``
 (``prepare``, ``run_chain``, ``position_bounds``), ``build`` (message dicts), ``encode``
-(``json.dumps`` of the added messages), ``write`` (``OutputLog.write_raw``: the ``mcap`` writer
-incl. compression), ``copy`` (``OutputLog.copy_record``), ``commit`` (finish, fsync, rename).
+(``encode_messages`` of the added messages), ``write`` (``OutputLog.copy_merged`` and
+``write_many``, older trees ``write_raw``: the ``mcap`` writer
+incl. compression and the copied messages), ``copy`` (``OutputLog.copy_record``: in older
+trees every input record, now only the records other than messages), ``commit`` (finish, fsync,
+rename).
 Prints one JSON line of seconds per phase and the total.
 """
 
@@ -17,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import sys
 import time
 from collections import defaultdict
@@ -67,14 +69,17 @@ def install() -> None:
         setattr(A, name, timed("build", getattr(A, name)))
     for name in ("pose_in_frame_batch", "location_fix_batch", "gnb_scene_update"):
         setattr(A.foxglove, name, timed("build", getattr(A.foxglove, name)))
-    L.OutputLog.write_raw = timed("write", L.OutputLog.write_raw)
-    L.OutputLog.copy_record = timed("copy", L.OutputLog.copy_record)
+    # writing: the merged runs of copied and added messages (copy_merged, write_many), or,
+    # in older trees, write_raw per added message and copy_record per input record
+    for name in ("copy_merged", "write_many", "write_raw", "copy_record"):
+        if hasattr(L.OutputLog, name):
+            phase = "copy" if name == "copy_record" else "write"
+            setattr(L.OutputLog, name, timed(phase, getattr(L.OutputLog, name)))
     L.OutputLog.commit = timed("commit", L.OutputLog.commit)
-    # encoding: whatever the annotator uses to turn a message dict into bytes
-    if hasattr(A, "encode_message"):
-        A.encode_message = timed("encode", A.encode_message)
-    else:
-        L.json.dumps = timed("encode", json.dumps)  # type: ignore[attr-defined]
+    # encoding: whatever the annotator uses to turn message dicts into bytes
+    for name in ("encode_messages", "encode_message"):
+        if hasattr(A, name):
+            setattr(A, name, timed("encode", getattr(A, name)))
     ST.read_segments = timed("read", ST.read_segments)
     A.read_segments = ST.read_segments
 

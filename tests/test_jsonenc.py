@@ -13,7 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tdoa_cli.io.jsonenc import decode_message, encode_message
+from tdoa_cli.io.jsonenc import decode_message, encode_message, encode_messages
 
 
 def _strict_loads(data: bytes):
@@ -90,6 +90,24 @@ def test_values_the_fast_encoder_refuses_are_encoded_as_the_standard_library_doe
 
 def test_a_string_spelled_null_is_not_mistaken_for_a_nan():
     assert _strict_loads(encode_message({"label": "null", "x": 1.5})) == {"label": "null", "x": 1.5}
+
+
+@settings(max_examples=200, derandomize=True)
+@given(st.lists(json_values, max_size=6))
+def test_encode_messages_is_encode_message_of_each(objs):
+    assert encode_messages(objs) == [encode_message(o) for o in objs]
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+@pytest.mark.parametrize("at", [0, 2])
+def test_encode_messages_refuses_a_nan_anywhere(bad, at):
+    msgs = [{"a": 1.0}, {"b": None}, {"c": [2.0]}]  # a null beside: the bytes hold null already
+    msgs[at] = {"x": {"y": [1.0, bad]}}
+    with pytest.raises(ValueError):
+        encode_messages(msgs)
+    msgs[at] = {"f": np.float64(bad)}  # the standard-encoder path (a NumPy scalar)
+    with pytest.raises(ValueError):
+        encode_messages(msgs)
 
 
 @pytest.mark.parametrize(

@@ -15,7 +15,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from tdoa_cli.io.logio import OutputLog, lean_add_message
+from tdoa_cli.io.logio import OutputLog, lean_add_many, lean_add_message
 
 
 def _write(ops: list[tuple], compression: CompressionType, lean: bool) -> bytes:
@@ -57,6 +57,54 @@ def _ops(seed: int) -> list[tuple]:
     return ops
 
 
+def _write_runs(ops: list[tuple], compression: CompressionType, seed: int) -> bytes:
+    """Write ``ops`` with ``lean_add_many``: the messages between other ops in seeded runs."""
+    rng = random.Random(seed)
+    buf = io.BytesIO()
+    w = Writer(buf, chunk_size=4096, compression=compression, enable_data_crcs=True)
+    add_many = lean_add_many(w)
+    assert add_many is not None
+    w.start(profile="p", library="test")
+    run: list[tuple] = []
+
+    def flush() -> None:
+        while run:  # runs of 1 to 300 messages, an empty run now and then
+            cut = rng.choice([0, 1, 2, 7, 50, 300])
+            add_many(run[:cut])
+            del run[:cut]
+
+    for op in ops:
+        if op[0] == "msg":
+            run.append(op[1:])
+            continue
+        flush()
+        if op[0] == "channel":
+            sid = w.register_schema(f"s{op[1]}", "jsonschema", b"{}")
+            w.register_channel(f"/t{op[1]}", "json", sid, {})
+        else:
+            w.add_metadata("m", {"k": str(op[1])})
+    flush()
+    w.finish()
+    return buf.getvalue()
+
+
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.NONE])
+@pytest.mark.parametrize("seed", [1, 2])
+def test_runs_give_the_same_bytes_as_the_stock_writer(compression, seed):
+    """``lean_add_many`` (runs of messages at once) writes what one ``add_message`` each does."""
+    ops = _ops(seed)
+    ref = _write(ops, compression, lean=False)
+    assert _write_runs(ops, compression, seed) == ref
+    # one run of everything between the other records: the chunk boundaries fall inside runs
+    assert _write_runs(ops, compression, seed + 100) == ref
+
+
+def test_runs_first_message_later_than_the_next():
+    """A run's start time is its smallest log time, in the statistics and in the chunk."""
+    ops = [("channel", 1), ("msg", 1, 50, b"a", 50, 1), ("msg", 1, 10, b"b", 10, 2)]
+    assert _write_runs(ops, CompressionType.NONE, 0) == _write(ops, CompressionType.NONE, False)
+
+
 @pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.NONE])
 @pytest.mark.parametrize("seed", [1, 2])
 def test_same_bytes_as_the_stock_writer(compression, seed):
@@ -91,5 +139,7 @@ def test_a_writer_without_the_internals_gets_none():
         pass
 
     assert lean_add_message(Other()) is None  # type: ignore[arg-type]
+    assert lean_add_many(Other()) is None  # type: ignore[arg-type]
     w = Writer(io.BytesIO(), use_chunking=False)
     assert lean_add_message(w) is None
+    assert lean_add_many(w) is None

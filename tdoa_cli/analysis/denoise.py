@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import heapq
 import math
+import operator
 import os
 from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -39,7 +40,7 @@ from tdoa_cli.estimation.track import ESTIMATORS, TrackState, config_for
 from tdoa_cli.io import foxglove
 from tdoa_cli.io.codec import DecodeStats, errors_to_msgs, estimates_to_msgs, truth_to_msgs
 from tdoa_cli.io.contents import CONTENTS, COUNTED_TOPICS, ContentsTally
-from tdoa_cli.io.jsonenc import encode_message, relaxed_gc
+from tdoa_cli.io.jsonenc import encode_messages, relaxed_gc
 from tdoa_cli.io.logio import InputLog, OutputLog, open_input
 from tdoa_cli.io.ros2truth import TopicTruth
 from tdoa_cli.io.schema import (
@@ -579,6 +580,10 @@ class _Annotator:
             c.status[STATUS_NAMES.get(int(code), "failed")] += int(n)
 
 
+#: the order of the added messages: log time, then the order they were made in
+_TIME_ORDER = operator.itemgetter(0, 1)
+
+
 def denoise(
     source: str,
     target: str,
@@ -619,7 +624,7 @@ def denoise(
         def seen(msg: Message, ch: Channel, schema: object) -> None:
             ann.in_topics.add(ch.topic)
 
-        pending: list[tuple[int, int, int, dict[str, Any]]] = []
+        pending: list[tuple[int, int, int, bytes]] = []
         tally = ContentsTally()
         for seg in read_segments(
             log, batch_windows=opts.batch_windows, summary=summ, on_message=seen, truth=truth
@@ -632,22 +637,17 @@ def denoise(
                 new.extend(ann.messages(batch, seg.deployment))
                 result.windows += len(batch)
                 tally.add(batch)
-            new.sort(key=lambda x: (x[0], x[1]))
-            pending = list(heapq.merge(pending, new, key=lambda x: (x[0], x[1])))
-            i = 0
-            for rec in seg.records:
-                if isinstance(rec, Message):
-                    t = int(rec.log_time)
-                    while i < len(pending) and pending[i][0] < t:
-                        tp, _, cid, m = pending[i]
-                        out.write_raw(cid, tp, encode_message(m))
-                        i += 1
-                out.copy_record(rec, log)
+            new.sort(key=_TIME_ORDER)
+            # encoded per segment (one search for NaN's null over all of them), then merged by
+            # log time with the copied records and written in runs (OutputLog.copy_merged)
+            data = encode_messages([m for _, _, _, m in new])
+            enc = [(t, o, cid, d) for (t, o, cid, _), d in zip(new, data, strict=True)]
+            pending = list(heapq.merge(pending, enc, key=_TIME_ORDER))
+            i = out.copy_merged(seg.records, log, [(t, cid, d) for t, _, cid, d in pending])
             pending = pending[i:]
             if progress is not None:
                 progress(log.bytes_read, log.size_bytes)
-        for t, _, cid, m in pending:
-            out.write_raw(cid, t, encode_message(m))
+        out.write_many([(t, cid, d) for t, _, cid, d in pending])
         result.decode = summ.stats
         result.input_sha256 = log.sha256
         tally.deployment = summ.deployment

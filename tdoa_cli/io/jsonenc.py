@@ -28,7 +28,7 @@ from __future__ import annotations
 import contextlib
 import gc
 import json
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import msgspec
@@ -54,6 +54,24 @@ def encode_message(message: Any) -> bytes:
     if b"null" in data:
         _ENCODER.encode(message)  # raises ValueError for NaN/inf, which msgspec wrote as null
     return data
+
+
+def encode_messages(messages: Sequence[Any]) -> list[bytes]:
+    """Encode messages as :func:`encode_message` does each, with the same bytes and errors.
+
+    One ``msgspec`` call per message and one search for ``null`` in all the bytes together (a
+    message is a JSON object, so no ``null`` can span two of them); only when one holds ``null``
+    (or ``msgspec`` refuses a value) are the messages taken one by one.
+    """
+    try:
+        out = list(map(_FAST_ENCODE, messages))
+    except TypeError:
+        return [encode_message(m) for m in messages]
+    if b"null" in b"".join(out):
+        for data, message in zip(out, messages, strict=True):
+            if b"null" in data:
+                _ENCODER.encode(message)  # raises ValueError for NaN/inf
+    return out
 
 
 def decode_message(data: bytes | bytearray | memoryview) -> Any:

@@ -16,6 +16,8 @@ import contextlib
 import dataclasses
 import hashlib
 import io
+import itertools
+import operator
 import os
 import select
 import shutil
@@ -27,7 +29,7 @@ import tempfile
 import threading
 import zlib
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, BinaryIO, cast
@@ -272,8 +274,50 @@ class _IndexSkippingReader(StreamReader):
 
 
 _MESSAGE_RECORD_HEAD = struct.Struct("<BQHIQQ")
+_INDEX_HEAD = struct.Struct("<BQHI")
+_OP_MESSAGE_INDEX = 0x07
 
 AddMessage = Callable[[int, int, bytes, int, int], None]
+#: one message for :data:`AddMany`: ``(channel_id, log_time, data, publish_time, sequence)``
+MessageItem = tuple[int, int, bytes, int, int]
+AddMany = Callable[[Sequence[MessageItem]], None]
+
+
+class _PackedIndex(MessageIndex):
+    """A ``MessageIndex`` whose record is written with two ``struct`` packs.
+
+    ``mcap``'s ``MessageIndex.write`` writes each (log time, offset) entry with two ``write8``
+    calls (two Python calls and two buffer writes per message, when the writer finalises a
+    chunk); this writes the same bytes (opcode 0x07, u64 record length, u16 channel id, u32
+    byte length of the entries, then u64 log time and u64 offset per entry,
+    [mcap.dev/spec](https://mcap.dev/spec)) at once.
+    """
+
+    def write(self, stream: Any) -> None:
+        """Write the record to ``stream`` (an ``mcap`` ``RecordBuilder``)."""
+        n = len(self.records)
+        stream.write(_INDEX_HEAD.pack(_OP_MESSAGE_INDEX, 6 + 16 * n, self.channel_id, 16 * n))
+        if n:
+            stream.write(struct.pack(f"<{2 * n}Q", *itertools.chain.from_iterable(self.records)))
+
+
+def _lean_state(writer: Writer) -> tuple[Any, Any, int, Callable[[], None]] | None:
+    """Return the private state of ``mcap`` 1.x's ``Writer`` that the lean paths use, or None."""
+    try:
+        stats = writer._Writer__statistics  # type: ignore[attr-defined]
+        builder = writer._Writer__chunk_builder  # type: ignore[attr-defined]
+        chunk_size = int(writer._Writer__chunk_size)  # type: ignore[attr-defined]
+        finalize = writer._Writer__finalize_chunk  # type: ignore[attr-defined]
+        if builder is None:
+            return None
+        for name in ("record_writer", "message_indices", "num_messages", "message_start_time"):
+            getattr(builder, name)
+        builder.record_writer._buffer.tell()
+        _ = stats.channel_message_counts
+        _ = (stats.message_count, stats.message_start_time, stats.message_end_time)
+    except AttributeError:
+        return None
+    return stats, builder, chunk_size, finalize
 
 
 def lean_add_message(writer: Writer) -> AddMessage | None:
@@ -289,20 +333,11 @@ def lean_add_message(writer: Writer) -> AddMessage | None:
     when they are not there, or the writer does not chunk, None, and the stock method is used.
     Arguments are positional: ``channel_id, log_time, data, publish_time, sequence``.
     """
-    try:
-        stats = writer._Writer__statistics  # type: ignore[attr-defined]
-        builder = writer._Writer__chunk_builder  # type: ignore[attr-defined]
-        chunk_size = int(writer._Writer__chunk_size)  # type: ignore[attr-defined]
-        finalize = writer._Writer__finalize_chunk  # type: ignore[attr-defined]
-        if builder is None:
-            return None
-        for name in ("record_writer", "message_indices", "num_messages", "message_start_time"):
-            getattr(builder, name)
-        builder.record_writer._buffer.tell()
-        counts = stats.channel_message_counts
-        _ = (stats.message_count, stats.message_start_time, stats.message_end_time)
-    except AttributeError:
+    state = _lean_state(writer)
+    if state is None:
         return None
+    stats, builder, chunk_size, finalize = state
+    counts = stats.channel_message_counts
     pack = _MESSAGE_RECORD_HEAD.pack
     indices = builder.message_indices  # cleared (not replaced) when a chunk is finalised
     rec = builder.record_writer
@@ -321,7 +356,7 @@ def lean_add_message(writer: Writer) -> AddMessage | None:
         buf = rec._buffer  # a new buffer after each chunk
         index = indices.get(channel_id)
         if not index:
-            index = indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+            index = indices[channel_id] = _PackedIndex(channel_id=channel_id, records=[])
         index.records.append((log_time, buf.tell()))
         builder.num_messages += 1
         size = _MESSAGE_FIXED_BYTES + len(data)
@@ -331,6 +366,74 @@ def lean_add_message(writer: Writer) -> AddMessage | None:
             finalize()
 
     return add
+
+
+def lean_add_many(writer: Writer) -> AddMany | None:
+    """Return a function that adds a run of messages to ``writer`` as :func:`lean_add_message`.
+
+    The same bytes as one ``add_message`` per item, in order; the bookkeeping that
+    :func:`lean_add_message` does per message is done once per chunk's share of the run (the
+    statistics' and the chunk's times from ``min``/``max`` of the run, the per-channel counts by
+    one ``Counter``), and the records of that share are joined and written with one buffer write.
+    Only the message index entries and the record heads stay per message. None when
+    :func:`lean_add_message` would be None.
+    """
+    state = _lean_state(writer)
+    if state is None:
+        return None
+    stats, builder, chunk_size, finalize = state
+    counts = stats.channel_message_counts
+    pack = _MESSAGE_RECORD_HEAD.pack
+    indices = builder.message_indices
+    rec = builder.record_writer
+    head_bytes = _RECORD_HEAD_BYTES + _MESSAGE_FIXED_BYTES
+    channel_of = operator.itemgetter(0)
+    time_of = operator.itemgetter(1)
+
+    def add_many(items: Sequence[MessageItem]) -> None:
+        n = len(items)
+        i = 0
+        while i < n:
+            buf = rec._buffer  # a new buffer after each chunk
+            off = buf.tell()
+            parts: list[bytes] = []
+            put = parts.append
+            j = i
+            for channel_id, log_time, data, publish_time, sequence in itertools.islice(
+                items, i, None
+            ):
+                index = indices.get(channel_id)
+                if not index:
+                    index = indices[channel_id] = _PackedIndex(channel_id=channel_id, records=[])
+                index.records.append((log_time, off))
+                put(pack(_OP_MESSAGE, _MESSAGE_FIXED_BYTES + len(data), channel_id, sequence,
+                         log_time, publish_time))
+                put(data)
+                off += head_bytes + len(data)
+                j += 1
+                if off > chunk_size:
+                    break
+            run = items[i:j] if i or j < n else items
+            lo = min(map(time_of, run))
+            hi = max(map(time_of, run))
+            if stats.message_count == 0 or lo < stats.message_start_time:
+                stats.message_start_time = lo
+            if hi > stats.message_end_time:  # noqa: PLR1730 - as in lean_add_message
+                stats.message_end_time = hi
+            for channel_id, m in Counter(map(channel_of, run)).items():
+                counts[channel_id] += m
+            stats.message_count += j - i
+            if builder.num_messages == 0 or lo < builder.message_start_time:
+                builder.message_start_time = lo
+            if hi > builder.message_end_time:  # noqa: PLR1730 - as above
+                builder.message_end_time = hi
+            builder.num_messages += j - i
+            buf.write(b"".join(parts))
+            i = j
+            if off > chunk_size:
+                finalize()
+
+    return add_many
 
 
 def _check_size(record: Any, name: str) -> None:
@@ -835,6 +938,7 @@ class OutputLog:
             self._unlock()
             raise
         self._add_message = lean_add_message(self._writer) or self._writer.add_message
+        self._add_many: AddMany = lean_add_many(self._writer) or self._add_each
         self._schema_map: dict[int, int] = {}
         self._channel_map: dict[int, int] = {}
         #: schema ids by content (name, encoding, data): an identical schema is written once
@@ -996,6 +1100,69 @@ class OutputLog:
         t = int(log_time_ns)
         self._add_message(channel_id, t, data, t, seq)
         self.n_messages += 1
+
+    def _add_each(self, items: Sequence[MessageItem]) -> None:
+        """Add ``items`` one by one (the writer without the lean paths)."""
+        add = self._add_message
+        for channel_id, log_time, data, publish_time, sequence in items:
+            add(channel_id, log_time, data, publish_time, sequence)
+
+    def copy_merged(
+        self, records: Sequence[Any], source: InputLog, added: Sequence[tuple[int, int, bytes]]
+    ) -> int:
+        """Copy ``records`` unchanged, with encoded messages ``added`` merged in by log time.
+
+        ``added`` holds ``(log_time_ns, channel_id, data)`` sorted by log time; each is written
+        as :meth:`write_raw` writes it, before the first input message of ``records`` with a
+        later log time (ties: the input message first). Returns how many of ``added`` were
+        written (the rest are later than every input message here; write them with a later
+        call). The same records in the same order as :meth:`write_raw` and :meth:`copy_record`
+        one at a time; the messages between two other records go to the writer in one run.
+        """
+        seqs = self._seq
+        cmap = self._channel_map
+        items: list[MessageItem] = []
+        put = items.append
+        i = 0
+        n_added = len(added)
+        n_copied = 0
+        for rec in records:
+            if not isinstance(rec, Message):
+                if items:
+                    self._add_many(items)
+                    items = []
+                    put = items.append
+                self.copy_record(rec, source)
+                continue
+            t = rec.log_time
+            while i < n_added and added[i][0] < t:
+                ta, cid, data = added[i]
+                seq = seqs[cid] = seqs.get(cid, 0) + 1
+                put((cid, ta, data, ta, seq))
+                i += 1
+            out_id = cmap.get(rec.channel_id)
+            if out_id is None:  # a channel first seen here: its record goes before the message
+                if items:
+                    self._add_many(items)
+                    items = []
+                    put = items.append
+                out_id = self.copy_channel(source.channels[rec.channel_id], source.schemas)
+            put((out_id, t, rec.data, rec.publish_time, rec.sequence))
+            n_copied += 1
+        if items:
+            self._add_many(items)
+        self.n_messages += n_copied + i
+        return i
+
+    def write_many(self, added: Sequence[tuple[int, int, bytes]]) -> None:
+        """Write encoded messages ``(log_time_ns, channel_id, data)`` as :meth:`write_raw` does."""
+        seqs = self._seq
+        items: list[MessageItem] = []
+        for t, cid, data in added:
+            seq = seqs[cid] = seqs.get(cid, 0) + 1
+            items.append((cid, t, data, t, seq))
+        self._add_many(items)
+        self.n_messages += len(items)
 
     def metadata(self, name: str, data: dict[str, str]) -> None:
         """Write a metadata record ``name`` (keys and values as strings)."""
