@@ -162,7 +162,7 @@ class Sample:
     truths: list[dict[str, Any]]
 
 
-def load_sample(path: Path, limit: int = 40) -> Sample:
+def load_sample(path: Path, limit: int = 40, *, legacy: bool = True) -> Sample:
     dep: Deployment | None = None
     wins: list[dict[str, Any]] = []
     truths: list[dict[str, Any]] = []
@@ -175,9 +175,9 @@ def load_sample(path: Path, limit: int = 40) -> Sample:
             if topic == D and dep is None:
                 dep = msg_to_deployment(msg, Where(path.name, D, 1))
             elif topic == M and len(wins) < limit:
-                wins.append(legacy_form(topic, msg))
+                wins.append(legacy_form(topic, msg) if legacy else msg)
             elif topic == T and len(truths) < limit:
-                truths.append(legacy_form(topic, msg))
+                truths.append(legacy_form(topic, msg) if legacy else msg)
             if len(wins) >= limit and len(truths) >= limit:
                 break
     assert dep is not None and wins and truths
@@ -550,3 +550,135 @@ def test_truth_damage_that_used_to_crash_is_counted(samples: dict[str, Sample], 
     assert np.isnan(b.truth_pos_m[1]).all() and (b.truth_los[1] == -1).all()
     assert np.isnan(b.truth_vel_mps[2]).all() and np.isfinite(b.truth_pos_m[2]).all()
     assert (b.truth_los[3] == -1).all() and (b.truth_los[[0, 2, 4]] >= 0).all()
+
+
+# --------------------------------------------------------------------------------------------
+# (c) random damage of the flat wire form (what this version writes), against the checks of
+#     the flat form as they were before the batched checks: every field through check_flat at
+#     add time (the reference), the truths nested at add time, SFN/slot window by window
+# --------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def flat_samples(samples: dict[str, Sample]) -> dict[str, Sample]:
+    out = {}
+    for p in SAMPLES:
+        s = load_sample(p, legacy=False)
+        if s.windows[0]["kind"] != "pair" and not isinstance(s.windows[0]["value_s"][0], list):
+            out[p.name] = s
+    assert len(out) >= 2
+    return out
+
+
+def assemble_reference(
+    dep: Deployment, wins: list[Any], truths: list[Any], monkeypatch: pytest.MonkeyPatch
+) -> Outcome:
+    """The per-window path with every flat field checked by ``check_flat`` at add time."""
+    from tdoa_cli.io.codec import common as CC
+    from tdoa_cli.io.codec import windows as CW
+
+    with monkeypatch.context() as m:
+        m.setattr(CW, "_flat_candidate", lambda w, msg, key, k, n: (
+            CC.check_flat(w, msg, key, k, n) is not None
+        ))
+        return assemble(dep, wins, truths, fast=False)
+
+
+_FLAT_KEYS = [*GRID_KEYS, "nr_sfn", "nr_slot"]
+
+
+def damage_flat_window(rng: np.random.Generator, w: dict[str, Any]) -> None:
+    """One random change of a window message in the flat wire form."""
+    keys = [key for key in _FLAT_KEYS if key in w] or ["value_s"]
+    key = keys[int(rng.integers(len(keys)))]
+    flat = w.get(key)
+    what = int(rng.integers(10))
+    if what <= 3 and isinstance(flat, list) and flat:  # an odd value in one entry
+        v = _odd(rng) if key not in ("nr_sfn", "nr_slot") else [
+            5000, -1, "x", None, 1.5, True, [1], 2**70, 1023, 0
+        ][int(rng.integers(10))]
+        flat[int(rng.integers(len(flat)))] = v
+    elif what == 4:  # missing indices: odd, out of range, repeated, not a list
+        size = len(flat) if isinstance(flat, list) else 1
+        if isinstance(flat, list) and flat and rng.integers(2):  # an odd value, listed missing
+            j = int(rng.integers(len(flat)))
+            flat[j] = [-1, 5000, 2**70, None, "x", 1.5, float("nan")][int(rng.integers(7))]
+            w[key + "_missing"] = [j]
+            return
+        w[key + "_missing"] = [
+            [0], [size - 1], [size], [-1], [True], ["1"], [1.0], [0, 0], [], None, 3, [[0]],
+            [2**70],
+        ][int(rng.integers(13))]
+    elif what == 5 and isinstance(flat, list) and flat:  # shorter or longer
+        if rng.integers(2):
+            flat.pop()
+        else:
+            flat.append(0)
+    elif what == 6:
+        w[key] = [None, "x", 3, {}, []][int(rng.integers(5))]
+    elif what == 7:
+        w.pop(key, None)
+    elif what == 8 and isinstance(flat, list) and flat:  # the nested form (an older log)
+        k = len(w["instance_t_ns"])
+        if len(flat) % k == 0:
+            n = len(flat) // k
+            w[key] = [flat[i * n : (i + 1) * n] for i in range(k)]
+    elif isinstance(flat, list):  # every entry odd but well formed
+        w[key] = [_odd(rng) if rng.random() < 0.3 else v for v in flat]
+
+
+def damage_flat_truth(rng: np.random.Generator, t: dict[str, Any]) -> None:
+    """One random change of a truth message in the flat wire form."""
+    key = ["position_m", "velocity_mps", "los", "los_missing", "dl_prs_id", "instance_t_ns"][
+        int(rng.integers(6))
+    ]
+    v = t.get(key)
+    what = int(rng.integers(5))
+    if key == "los_missing":
+        size = len(t["los"]) if isinstance(t.get("los"), list) else 1
+        t[key] = [[0], [size], [-1], [True], [0, 0], None, "x", [[1]], []][int(rng.integers(9))]
+    elif key == "dl_prs_id":
+        t[key] = [[], "x", [3, 2, 1, 0, 4, 5, 6, 7], [0, 1]][int(rng.integers(4))]
+    elif key == "instance_t_ns" and isinstance(v, list) and v:
+        v.pop()
+    elif what <= 1 and isinstance(v, list) and v:
+        v[int(rng.integers(len(v)))] = _odd(rng) if key != "los" else [
+            None, 1, "x", True, False, [True], 0.0
+        ][int(rng.integers(7))]
+    elif what == 2 and isinstance(v, list) and v:
+        v.pop()
+    elif what == 3:
+        t[key] = [None, "x", 3, [], {}][int(rng.integers(5))]
+    else:
+        t.pop(key, None)
+
+
+@pytest.mark.slow
+def test_random_damage_of_the_flat_form_equals_the_reference(
+    flat_samples: dict[str, Sample], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    rng = np.random.default_rng(20261218)
+    names = sorted(flat_samples)
+    seen = {"ok": 0, "error": 0}
+    changed = 0
+    for _ in range(800):
+        s = flat_samples[names[int(rng.integers(len(names)))]]
+        b = int(rng.integers(1, min(16, len(s.windows)) + 1))
+        start = int(rng.integers(0, len(s.windows) - b + 1))
+        wins = clone(s.windows[start : start + b])
+        truths = clone(s.truths[start : start + b])
+        for _ in range(int(rng.integers(1, 4))):
+            if rng.random() < 0.6:
+                damage_flat_window(rng, wins[int(rng.integers(b))])
+            else:
+                damage_flat_truth(rng, truths[int(rng.integers(len(truths)))])
+        ref = assemble_reference(s.dep, wins, truths, monkeypatch)
+        got = assemble(s.dep, wins, truths, fast=True)
+        assert got[0] == ref[0], (got[1], ref[1])
+        if ref[0] == "error":
+            assert got[1] == ref[1]
+        else:
+            assert_same_batches(got[1], ref[1])
+        assert got[2] == ref[2]
+        seen[ref[0]] += 1
+        changed += ref[0] == "ok" and bool(ref[2][1] or ref[2][2])
+    assert seen["ok"] > 150 and seen["error"] > 40, seen
+    assert changed > 150, changed

@@ -203,6 +203,110 @@ def _los_stacked(sel: Sequence[dict[str, Any]], k: int, ids: list[int]) -> NDArr
     return np.where(np.isnan(a), -1, a).astype(np.int8)
 
 
+def _flat_k3(values: Sequence[Any], k: int) -> NDArray[np.float64] | None:
+    """Return values that are each a flat [3K] list of JSON numbers as one [m, K, 3] array.
+
+    None unless every one is (what :func:`nested_truth` turns into the [K][3] lists that
+    :func:`k_by_3` stacks at once: the same array).
+    """
+    if set(map(type, values)) != {list} or set(map(len, values)) != {3 * k}:
+        return None
+    flat = list(itertools.chain.from_iterable(values))
+    if not set(map(type, flat)) <= REAL_TYPES:
+        return None
+    try:
+        return np.array(flat, dtype=np.float64).reshape(len(values), k, 3)
+    except OverflowError:  # an integer beyond the float range
+        return None
+
+
+def attach_flat_truth(
+    batch: WindowBatch,
+    truths: Sequence[dict[str, Any] | None],
+    ids: list[int],
+    stats: DecodeStats,
+) -> bool:
+    """Attach truths in the flat wire form to ``batch`` at once, as :func:`attach_truth` would.
+
+    ``truths`` are the messages as decoded (not :func:`nested_truth`). Only when every one is
+    in the common form this version writes: positions, and the velocities of the windows with a
+    usable position, flat [3K] JSON numbers; the LOS flags of those windows flat [K*N] JSON
+    true/false/null over the deployment's gNBs ``ids`` in order with valid ``los_missing``
+    indices, for truths of K instances. Then the same arrays and counts as :func:`attach_truth`
+    of the nested truths; else False, with nothing set or counted (the caller takes that path).
+    """
+    b, k, n = batch.shape
+    of = {i: t for i, t in enumerate(truths) if t is not None}
+    if not of:
+        return True
+    if n == 0:  # no gNB columns: the per-truth path
+        return False
+    rows = list(of)
+    pos_a = _flat_k3([of[i].get("position_m") for i in rows], k)
+    if pos_a is None:
+        return False
+    ok: NDArray[np.bool_] = np.asarray((np.abs(pos_a) <= MAX_ABS_POSITION_M).all(axis=(1, 2)))
+    good = np.asarray(rows)[ok].tolist()
+    with_vel = [i for i in good if of[i].get("velocity_mps") is not None]
+    vel_a = _flat_k3([of[i]["velocity_mps"] for i in with_vel], k) if with_vel else None
+    if with_vel and vel_a is None:
+        return False
+    with_los = [
+        i
+        for i in good
+        if isinstance(of[i].get("los"), list) and isinstance(of[i].get("dl_prs_id"), list)
+    ]
+    flags: NDArray[np.int8] | None = None
+    if with_los:
+        size = k * n
+        sel = [of[i] for i in with_los]
+        if not all(
+            t["dl_prs_id"] == ids
+            and isinstance(t.get("instance_t_ns"), list)
+            and len(t["instance_t_ns"]) == k
+            for t in sel
+        ):
+            return False
+        los_rows = [t["los"] for t in sel]
+        if set(map(len, los_rows)) != {size}:
+            return False
+        values = list(itertools.chain.from_iterable(los_rows))
+        if not set(map(type, values)) <= FLAG_TYPES:
+            return False
+        misses = [t.get("los" + MISSING_SUFFIX) for t in sel]
+        for miss in misses:
+            if miss is not None and not (
+                type(miss) is list
+                and (
+                    not miss
+                    or (set(map(type, miss)) == {int} and min(miss) >= 0 and max(miss) < size)
+                )
+            ):
+                return False
+        a = np.array(values, dtype=np.float64).reshape(len(sel), size)  # null -> NaN
+        for j, miss in enumerate(misses):
+            if miss:
+                a[j, miss] = np.nan
+        flags = np.where(np.isnan(a), -1, a).astype(np.int8).reshape(len(sel), k, n)
+    pos = np.full((b, k, 3), np.nan)
+    vel = np.full((b, k, 3), np.nan)
+    los = np.full((b, k, n), -1, dtype=np.int8)
+    if not ok.all():
+        stats.dropped_measurements[POSITION_DROPPED] += int((~ok).sum())
+    pos[good] = pos_a[ok]
+    if vel_a is not None:
+        vok = np.asarray((np.abs(vel_a) <= MAX_ABS_POSITION_M).all(axis=(1, 2)))
+        if not vok.all():
+            stats.dropped_measurements[VELOCITY_DROPPED] += int((~vok).sum())
+        vel[np.asarray(with_vel)[vok].tolist()] = vel_a[vok]
+    if flags is not None:
+        los[with_los] = flags
+    batch.truth_pos_m = pos
+    batch.truth_vel_mps = vel
+    batch.truth_los = los
+    return True
+
+
 def attach_truth(
     batch: WindowBatch,
     truths: Sequence[dict[str, Any] | None],

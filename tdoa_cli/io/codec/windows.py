@@ -40,7 +40,7 @@ from tdoa_cli.io.codec.common import (
     schema_range,
     time_obj,
 )
-from tdoa_cli.io.codec.truth import attach_truth, nested_truth
+from tdoa_cli.io.codec.truth import attach_flat_truth, attach_truth, nested_truth
 from tdoa_cli.io.schema import MEASUREMENT_WINDOW
 from tdoa_cli.model.batch import MEASUREMENT_KINDS, Deployment, WindowBatch
 from tdoa_cli.model.constants import MAX_INSTANCES
@@ -237,17 +237,47 @@ def nested_window(where: Where, msg: dict[str, Any], k: int, n: int) -> dict[str
     return out
 
 
+_INT = frozenset({int})
+
+
+def _flat_candidate(where: Where, msg: dict[str, Any], key: str, k: int, n: int | None) -> bool:
+    """Return whether field ``key`` of ``msg`` may be stacked in the flat wire form as it is.
+
+    Raises exactly what :func:`~tdoa_cli.io.codec.common.check_flat` raises, but scans the
+    elements' types only when that decides between an error and an older log's nested form: a
+    list of the flat length is a candidate without a scan, and the stacking
+    (:meth:`WindowAssembler._grid_flat`, :meth:`WindowAssembler._int_rows`) checks the types of
+    a whole batch at once, nesting the windows (:func:`nested_window`, the full check) when a
+    value is not a JSON number or null. True where ``check_flat`` would give a list, False
+    where it gives None, except a list of the flat length holding lists: True here (with valid
+    ``key_missing``), nested later, with the same result.
+    """
+    flat = msg.get(key)
+    if not isinstance(flat, list):
+        return False
+    size = k if n is None else k * n
+    if len(flat) == size:
+        miss = msg.get(key + MISSING_SUFFIX)
+        if miss is None:
+            return True
+        if type(miss) is list and (
+            not miss or (set(map(type, miss)) == _INT and min(miss) >= 0 and max(miss) < size)
+        ):
+            return True
+    return check_flat(where, msg, key, k, n) is not None
+
+
 def checked_wire(where: Where, msg: dict[str, Any], k: int, n: int) -> bool:
     """Check ``msg``'s grids (and SFN/slot) in the flat wire form, converting nothing.
 
     True when every grid field present is flat, so the message can be stacked as it is
     (:meth:`WindowAssembler._grid_flat`); False when some field is not (an older log's nested
     form, or not a list: :func:`nested_window` and the per-window path take those). Raises
-    what :func:`nested_window` raises, in the same field order.
+    what :func:`nested_window` raises, in the same field order (:func:`_flat_candidate`).
     """
     flat = True
     for key, width in _WIRE_FIELDS:
-        if key in msg and check_flat(where, msg, key, k, n if width else None) is None:
+        if key in msg and not _flat_candidate(where, msg, key, k, n if width else None):
             flat = False
     return flat
 
@@ -342,18 +372,24 @@ class WindowAssembler:
             raise where.error(
                 f"a window holds 1..{MAX_INSTANCES} instances, got {k} in 'instance_t_ns'"
             )
-        if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in t):
+        # the element checks on the set of types first (C loops); other types one by one
+        if not (set(map(type, t)) == _INT and min(t) >= 0) and not all(
+            isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in t
+        ):
             raise where.error("field 'instance_t_ns' must hold non-negative integers (ns)")
-        if not ids or not all(isinstance(v, int) and not isinstance(v, bool) for v in ids):
+        if not ids or (
+            set(map(type, ids)) != _INT
+            and not all(isinstance(v, int) and not isinstance(v, bool) for v in ids)
+        ):
             raise where.error("field 'dl_prs_id' must be a non-empty list of integers")
         self.stats.windows += 1
         if not 0 <= wid <= INT64_MAX:
             self.stats.skipped["window_id out of range (0..2^63-1)"] += 1
             return None
-        if any(v > INT64_MAX for v in t):
+        if max(t) > INT64_MAX:
             self.stats.skipped["instance time out of range (above 2^63-1 ns)"] += 1
             return None
-        if any(b < a for a, b in itertools.pairwise(t)):
+        if t != sorted(t):
             self.stats.skipped["instance times out of order"] += 1
             return None
         if kind == "pair":
@@ -448,11 +484,15 @@ class WindowAssembler:
         return p.msg.get(key)
 
     def add_truth(self, msg: Any, index: int, topic: str) -> None:
-        """Check and keep the ``tdoa.GroundTruth`` message ``msg`` for its window (nested form)."""
+        """Check and keep the ``tdoa.GroundTruth`` message ``msg`` for its window.
+
+        Kept as decoded; :meth:`_stack` attaches the truths of a batch in the flat wire form at
+        once (:func:`~tdoa_cli.io.codec.truth.attach_flat_truth`), others in the nested form.
+        """
         where = Where(self.source, topic, index)
         wid = where.need(msg, "window_id", int)
         where.need(msg, "position_m", list)
-        self._truth[int(wid)] = nested_truth(msg)
+        self._truth[int(wid)] = msg  # as decoded: converted at the stacking
 
     def flush(self) -> list[WindowBatch]:
         """Stack the pending windows into batches (one per kind and K) and forget them."""
@@ -522,18 +562,18 @@ class WindowAssembler:
         # a measurement whose reported quality is unusable stays valid: its variance is filled in
         batch.value_s = np.where(valid, value, np.nan)
         batch.valid = valid
-        batch.sfn = np.array(
-            [self._int_row(self._short_row(p, "nr_sfn", k), k, "nr_sfn", SFN_MAX) for p in ps],
-            dtype=np.int64,
-        )
-        batch.slot = np.array(
-            [self._int_row(self._short_row(p, "nr_slot", k), k, "nr_slot", SLOT_MAX) for p in ps],
-            dtype=np.int64,
-        )
-        truths = [self._truth.get(int(p.msg["window_id"])) for p in ps]
-        if pairs is not None:  # LOS flags are per gNB; a pair column has none
-            truths = [None if t is None else {**t, "los": None} for t in truths]
-        attach_truth(batch, truths, self._ids, self.stats, fast=self.fast_path)
+        batch.sfn = self._int_rows(ps, "nr_sfn", k, SFN_MAX)
+        batch.slot = self._int_rows(ps, "nr_slot", k, SLOT_MAX)
+        raw = [self._truth.get(int(p.msg["window_id"])) for p in ps]
+        if (
+            pairs is not None
+            or not self.fast_path
+            or not attach_flat_truth(batch, raw, self._ids, self.stats)
+        ):
+            truths = [None if t is None else nested_truth(t) for t in raw]
+            if pairs is not None:  # LOS flags are per gNB; a pair column has none
+                truths = [None if t is None else {**t, "los": None} for t in truths]
+            attach_truth(batch, truths, self._ids, self.stats, fast=self.fast_path)
         if pairs is not None:
             batch.truth_los = None
         return batch
@@ -655,6 +695,43 @@ class WindowAssembler:
             full[i][:, p.cols[ok]] = g[:, ok]
             present = True
         return full, present, nonfinite
+
+    def _int_rows(self, ps: Sequence[_Pending], key: str, k: int, hi: int) -> NDArray[np.int64]:
+        """Return the optional [K] small-integer field ``key`` (SFN, slot) of ``ps`` as [b, K].
+
+        -1 where unknown. Flat windows that all carry it as K JSON integers (or all lack it) are
+        converted at once, with the counts :meth:`_int_row` of each would give; else window by
+        window.
+        """
+        b = len(ps)
+        if self.fast_path and all(p.flat for p in ps):
+            rows: list[Any] = [p.msg.get(key) for p in ps]
+            kinds = set(map(type, rows))
+            if kinds == {type(None)}:
+                return np.full((b, k), -1, dtype=np.int64)
+            same = kinds == {list} and set(map(len, rows)) == {k}
+            values = list(itertools.chain.from_iterable(rows)) if same else []
+            if same and set(map(type, values)) == _INT:
+                try:
+                    a = np.array(values, dtype=np.int64).reshape(b, k)
+                except OverflowError:  # beyond 64 bits: out of range, window by window
+                    a = None
+                if a is not None:
+                    bad = (a < 0) | (a > hi)
+                    for i, miss in enumerate(p.msg.get(key + MISSING_SUFFIX) for p in ps):
+                        if miss:  # the unknown entries (checked indices): -1, not counted
+                            a[i, miss] = -1
+                            bad[i, miss] = False
+                    n_bad = int(np.count_nonzero(bad))
+                    if n_bad:
+                        self.stats.dropped_measurements[
+                            f"{IGNORED}'{key}' not an integer in 0..{hi}"
+                        ] += n_bad
+                        a[bad] = -1
+                    return a
+        return np.array(
+            [self._int_row(self._short_row(p, key, k), k, key, hi) for p in ps], dtype=np.int64
+        ).reshape(b, k)
 
     def _int_row(self, row: Any, k: int, key: str, hi: int) -> list[int]:
         """Read an optional [K] list of small integers (SFN, slot); -1 where unknown.
