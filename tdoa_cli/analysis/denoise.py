@@ -19,7 +19,6 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
-from mcap.records import Channel, Message
 
 from tdoa_cli import __version__
 from tdoa_cli.analysis.cluster import map_files
@@ -621,14 +620,10 @@ def denoise(
             _smoother_pass(source, opts, [ann.track_states[c.chain_id] for c in smooth])
         summ = LogSummary(log.name)
 
-        def seen(msg: Message, ch: Channel, schema: object) -> None:
-            ann.in_topics.add(ch.topic)
-
         pending: list[tuple[int, int, int, bytes]] = []
         tally = ContentsTally()
-        for seg in read_segments(
-            log, batch_windows=opts.batch_windows, summary=summ, on_message=seen, truth=truth
-        ):
+        for seg in read_segments(log, batch_windows=opts.batch_windows, summary=summ, truth=truth):
+            # every channel so far (a superset of the channels of the messages read so far)
             for ch in log.channels.values():
                 ann.in_topics.add(ch.topic)
             new: list[tuple[int, int, int, dict[str, Any]]] = []

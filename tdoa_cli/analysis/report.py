@@ -426,13 +426,15 @@ def read_report_data(
     gnb = _GnbAccumulator()
     bad_estimates: Counter[str] = Counter()
 
+    def estimates(ch: Channel, schema: Schema | None) -> bool:
+        return (
+            schema is not None
+            and schema.name == POSITION_ESTIMATE
+            and ch.topic.startswith(TOPIC_ESTIMATE_PREFIX)
+        )
+
     def on_message(msg: Message, ch: Channel, schema: Schema | None) -> None:
-        if (
-            schema is None
-            or schema.name != POSITION_ESTIMATE
-            or not ch.topic.startswith(TOPIC_ESTIMATE_PREFIX)
-        ):
-            return
+        # only the estimate channels' messages (read_segments asks estimates() per channel)
         try:
             d = decode_message(msg.data)
             cid = d["chain_id"]
@@ -451,11 +453,12 @@ def read_report_data(
         c.window_id.append(wid)
         pos = d.get("position_m")
         c.solved.append(int(status in STATUS_SOLVED and isinstance(pos, list)))
+        # a float is taken as it is (what _num gives it); anything else through _num
         for key in ("err_e_m", "err_n_m", "err_u_m", "err_h_m", "err_v_m", "err_3d_m"):
             v = d.get(key)
-            c.err[key].append(_num(v))
+            c.err[key].append(v if type(v) is float else _num(v))
         r = d.get("residual_rms_m")
-        c.residual_rms_m.append(_num(r))
+        c.residual_rms_m.append(r if type(r) is float else _num(r))
         c.pending_cov.append(d.get("covariance_m2"))  # sigmas and NEES: ChainData.flush
         for key, lst in (
             ("peb_m", c.peb_m),
@@ -463,12 +466,19 @@ def read_report_data(
             ("pcrb_m", c.pcrb_m),
         ):
             p = d.get(key)
-            lst.append(_num(p))
+            lst.append(p if type(p) is float else _num(p))
 
     with relaxed_gc(), open_input(path) as log:
         summ = LogSummary(log.name)
         rep.name = log.name
-        for seg in read_segments(log, summary=summ, on_message=on_message, progress=progress):
+        for seg in read_segments(
+            log,
+            summary=summ,
+            on_message=on_message,
+            on_message_if=estimates,
+            keep_records=False,  # nothing is copied
+            progress=progress,
+        ):
             for batch in seg.batches:
                 assert seg.deployment is not None
                 rep.windows += len(batch)

@@ -722,9 +722,19 @@ class InputLog:
         got_footer = False
         seen: Counter[type] = Counter()
         stats: Statistics | None = None
+        channels = self.channels
         try:
             for record in self._unchunked(reader.records):
                 n_records += 1
+                if in_data and type(record) is Message:  # the common case first
+                    seen[Message] += 1
+                    if record.channel_id not in channels:
+                        raise LogFormatError(
+                            f"{self.name}: message on unknown channel id {record.channel_id}: "
+                            "the file is corrupted"
+                        )
+                    yield record
+                    continue
                 if isinstance(record, Header):
                     self.header = record
                     continue
@@ -807,15 +817,20 @@ class InputLog:
         Chunks are decompressed within the limits of :func:`_decompress_bounded`; messages and
         attachments within :data:`MAX_MESSAGE_BYTES`.
         """
+        name = self.name
         for record in records:
             if isinstance(record, Chunk):
-                data = _decompress_bounded(record, self.name)
+                data = _decompress_bounded(record, name)
                 plain = dataclasses.replace(record, compression="", data=data)
-                for inner in chunk_records(plain):
-                    _check_size(inner, self.name)
-                    yield inner
+                inner = chunk_records(plain)
+                if len(data) <= MAX_MESSAGE_BYTES:  # no record in it can be larger
+                    yield from inner
+                    continue
+                for rec in inner:
+                    _check_size(rec, name)
+                    yield rec
             else:
-                _check_size(record, self.name)
+                _check_size(record, name)
                 yield record
 
     def _check_statistics(self, stats: Statistics, seen: Counter[type]) -> None:

@@ -109,20 +109,28 @@ def _json(data: bytes, where: Where) -> Any:
         raise where.error("not valid JSON (nested too deeply)") from err
 
 
+#: what :func:`read_segments` does with a channel's messages (decided once per channel)
+_OTHER, _SKIP, _WINDOW, _TRUTH, _DEPLOYMENT = range(5)
+
+
 def read_segments(
     log: InputLog,
     *,
     batch_windows: int = 4096,
     summary: LogSummary | None = None,
     on_message: Callable[[Message, Channel, Schema | None], None] | None = None,
+    on_message_if: Callable[[Channel, Schema | None], bool] | None = None,
+    keep_records: bool = True,
     progress: ProgressFn | None = None,
     truth: TopicTruth | None = None,
 ) -> Iterator[Segment]:
     """Yield the log as segments. Raises LogFormatError for a file that is not a ``tdoa`` log.
 
-    ``on_message`` sees every message (e.g. to collect estimates for ``report``). ``progress``
-    (:data:`ProgressFn`) is told the bytes read every :data:`PROGRESS_EVERY_MESSAGES` messages
-    and once at the end of the pass.
+    ``on_message`` sees every message (e.g. to collect estimates for ``report``), or with
+    ``on_message_if`` only the messages of the channels for which that returns True (asked once
+    per channel). ``keep_records`` False: the segments' ``records`` stay empty (a pass that
+    copies nothing). ``progress`` (:data:`ProgressFn`) is told the bytes read every
+    :data:`PROGRESS_EVERY_MESSAGES` messages and once at the end of the pass.
 
     ``truth`` (:class:`~tdoa_cli.io.ros2truth.TopicTruth`, its fixes collected by a first pass,
     :meth:`~tdoa_cli.io.ros2truth.TopicTruth.collect`): the windows' ground truth comes from the
@@ -138,9 +146,15 @@ def read_segments(
     counts: Counter[int] = Counter()
     n_windows_seen = 0
     n_messages = 0
+    per_topic = summ.messages_per_topic
+    # per channel id (a channel's first record is the one kept, InputLog.records): the channel,
+    # its schema, what to do with its messages, whether on_message sees them
+    channels: dict[int, tuple[Channel, Schema | None, int, bool]] = {}
+    first_ns, last_ns = summ.first_ns, summ.last_ns
 
     def flush() -> Segment:
         nonlocal records
+        summ.first_ns, summ.last_ns = first_ns, last_ns
         batches = assembler.flush() if assembler is not None else []
         if truth is not None:
             truth.attach(batches, deployment)
@@ -150,25 +164,47 @@ def read_segments(
 
     for rec in log.records():
         if isinstance(rec, Message):
-            ch = log.channels[rec.channel_id]
-            schema = log.schemas.get(ch.schema_id)
+            info = channels.get(rec.channel_id)
+            if info is None:
+                ch = log.channels[rec.channel_id]
+                schema = log.schemas.get(ch.schema_id)
+                sname = schema.name if schema is not None else ""
+                if truth is not None and ch.topic == truth.topic:
+                    role = _SKIP  # read by truth.collect before this pass
+                elif sname == MEASUREMENT_WINDOW and ch.topic == TOPIC_MEASUREMENTS:
+                    role = _WINDOW
+                elif sname == GROUND_TRUTH and ch.topic == TOPIC_TRUTH:
+                    role = _TRUTH
+                elif sname == DEPLOYMENT and ch.topic == TOPIC_DEPLOYMENT:
+                    role = _DEPLOYMENT
+                else:
+                    role = _OTHER
+                seen = on_message is not None and (
+                    on_message_if is None or on_message_if(ch, schema)
+                )
+                info = channels[rec.channel_id] = (ch, schema, role, seen)
+            ch, schema, role, seen = info
             counts[rec.channel_id] += 1
             n_messages += 1
             if progress is not None and n_messages % PROGRESS_EVERY_MESSAGES == 0:
                 progress(log.bytes_read, log.size_bytes)
-            summ.messages_per_topic[ch.topic] += 1
+            per_topic[ch.topic] += 1
             t = int(rec.log_time)
-            summ.first_ns = t if summ.first_ns is None else min(summ.first_ns, t)
-            summ.last_ns = t if summ.last_ns is None else max(summ.last_ns, t)
-            if assembler is not None and len(assembler) >= batch_windows and t > last_window_time:
+            if first_ns is None:
+                first_ns = last_ns = t
+            elif t < first_ns:
+                first_ns = t
+            elif t > last_ns:  # type: ignore[operator]  # set together with first_ns
+                last_ns = t
+            if t > last_window_time and assembler is not None and len(assembler) >= batch_windows:
                 yield flush()
-            records.append(rec)
-            sname = schema.name if schema is not None else ""
-            if on_message is not None:
-                on_message(rec, ch, schema)
-            if truth is not None and ch.topic == truth.topic:
-                continue  # read by truth.collect before this pass
-            if sname == MEASUREMENT_WINDOW and ch.topic == TOPIC_MEASUREMENTS:
+            if keep_records:
+                records.append(rec)
+            if seen:
+                on_message(rec, ch, schema)  # type: ignore[misc]  # seen: on_message is set
+            if role in (_OTHER, _SKIP):
+                continue
+            if role == _WINDOW:
                 where = Where(log.name, ch.topic, counts[rec.channel_id])
                 if assembler is None:
                     raise where.error(
@@ -178,7 +214,7 @@ def read_segments(
                 n_windows_seen += 1
                 if assembler.add_window(_json(rec.data, where), counts[rec.channel_id]) is not None:
                     last_window_time = max(last_window_time, t)
-            elif sname == GROUND_TRUTH and ch.topic == TOPIC_TRUTH:
+            elif role == _TRUTH:
                 where = Where(log.name, ch.topic, counts[rec.channel_id])
                 if truth is not None:
                     raise ConfigError(
@@ -187,7 +223,7 @@ def read_segments(
                     )
                 if assembler is not None:
                     assembler.add_truth(_json(rec.data, where), counts[rec.channel_id], ch.topic)
-            elif sname == DEPLOYMENT and ch.topic == TOPIC_DEPLOYMENT:
+            else:
                 where = Where(log.name, ch.topic, counts[rec.channel_id])
                 new = msg_to_deployment(_json(rec.data, where), where)
                 if assembler is not None:
@@ -201,7 +237,9 @@ def read_segments(
                 summ.metadata.append((rec.name, dict(rec.metadata)))
             elif isinstance(rec, Attachment):
                 summ.n_attachments += 1
-            records.append(rec)
+            if keep_records:
+                records.append(rec)
+    summ.first_ns, summ.last_ns = first_ns, last_ns
     if progress is not None:
         progress(log.bytes_read, log.size_bytes)
     yield flush()
