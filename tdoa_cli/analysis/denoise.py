@@ -581,6 +581,8 @@ class _Annotator:
 
 #: the order of the added messages: log time, then the order they were made in
 _TIME_ORDER = operator.itemgetter(0, 1)
+#: added messages encoded at once (their dicts are released block by block)
+ENCODE_BLOCK = 4096
 
 
 def denoise(
@@ -633,11 +635,18 @@ def denoise(
                 result.windows += len(batch)
                 tally.add(batch)
             new.sort(key=_TIME_ORDER)
-            # encoded per segment (one search for NaN's null over all of them), then merged by
-            # log time with the copied records and written in runs (OutputLog.copy_merged)
-            data = encode_messages([m for _, _, _, m in new])
-            enc = [(t, o, cid, d) for (t, o, cid, _), d in zip(new, data, strict=True)]
+            # encoded in blocks (each message's dict replaced by its bytes, so the dicts go as
+            # they are encoded), then merged by log time with the copied records and written
+            # in runs (OutputLog.copy_merged)
+            enc: list[tuple[int, int, int, bytes]] = []
+            while new:
+                block = new[:ENCODE_BLOCK]
+                del new[:ENCODE_BLOCK]
+                data = encode_messages([m for _, _, _, m in block])
+                enc.extend((t, o, cid, d) for (t, o, cid, _), d in zip(block, data, strict=True))
+            block, data = [], []
             pending = list(heapq.merge(pending, enc, key=_TIME_ORDER))
+            enc = []
             i = out.copy_merged(seg.records, log, [(t, cid, d) for t, _, cid, d in pending])
             pending = pending[i:]
             if progress is not None:

@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import itertools
 import json
+import operator
 from collections.abc import Iterator, Sequence
 from typing import Any
 
@@ -59,15 +61,14 @@ def encode_message(message: Any) -> bytes:
 def encode_messages(messages: Sequence[Any]) -> list[bytes]:
     """Encode messages as :func:`encode_message` does each, with the same bytes and errors.
 
-    One ``msgspec`` call per message and one search for ``null`` in all the bytes together (a
-    message is a JSON object, so no ``null`` can span two of them); only when one holds ``null``
-    (or ``msgspec`` refuses a value) are the messages taken one by one.
+    The ``msgspec`` calls and the searches for ``null`` run as C loops (``map``); only when one
+    holds ``null`` (or ``msgspec`` refuses a value) are the messages taken one by one.
     """
     try:
         out = list(map(_FAST_ENCODE, messages))
     except TypeError:
         return [encode_message(m) for m in messages]
-    if b"null" in b"".join(out):
+    if any(map(operator.contains, out, itertools.repeat(b"null"))):
         for data, message in zip(out, messages, strict=True):
             if b"null" in data:
                 _ENCODER.encode(message)  # raises ValueError for NaN/inf
