@@ -225,6 +225,8 @@ class History:
 
 _EYE3 = np.eye(3)
 _ONES3 = np.ones(3)
+_XYZ = np.array([1.0, 1.0, 1.0, 0.0])
+_EYES: dict[int, FloatArray] = {}  # I_3 stacked S times (a same-shape add is cheaper)
 
 
 def _solve_np(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -262,48 +264,80 @@ class _Linear:
         else:
             self.col_a = anchors_m
             self.col_b = None
+        # one position, flat: each column's row [x, y, z, *] as 4 consecutive values, so that
+        # every operation is on same-shape 1-D arrays (NumPy's broadcasting costs ~3 us a call)
+        n = self.col_a.shape[0]
+        self.n = n
+        self.idx4 = np.tile(np.arange(4), n)  # the state's [x, y, z, vx] for every column
+        self.rep4 = np.repeat(np.arange(n), 4)
+        self.a4 = np.concatenate([self.col_a, np.zeros((n, 1))], axis=1).ravel()
+        self.b4: FloatArray | None = None
+        if self.col_b is not None:
+            self.b4 = np.concatenate([self.col_b, np.zeros((n, 1))], axis=1).ravel()
 
-    def __call__(self, p: FloatArray, meas: FloatArray, ref: int) -> tuple[FloatArray, FloatArray]:
-        """Innovations ``[M,N]`` and position Jacobians ``[M,N,3]`` of every column at ``p`` [M,1,3].
+    def one(self, x: FloatArray, meas: FloatArray, ref: int) -> FloatArray:
+        """``[H | nu]`` ``[N,4]`` of every column at the position of the state ``x`` [6].
+
+        The same values as :meth:`__call__` for one position, with fewer and cheaper calls.
+        """
+        n = self.n
+        xf = x.take(self.idx4)
+        d = xf - self.a4
+        r = np.sqrt((d * d).reshape(n, 4).dot(_XYZ))
+        g: FloatArray = (d / r.take(self.rep4)).reshape(n, 4)
+        if self.kind == "toa":
+            g[:, 3] = meas - r
+        elif self.kind == "pair":
+            assert self.b4 is not None
+            db = xf - self.b4
+            rb = np.sqrt((db * db).reshape(n, 4).dot(_XYZ))
+            g -= (db / rb.take(self.rep4)).reshape(n, 4)
+            g[:, 3] = meas - (r - rb)
+        else:
+            g -= g[ref].copy()
+            g[:, 3] = meas - (r - r[ref])
+        return g
+
+    def __call__(self, p: FloatArray, meas: FloatArray, ref: int) -> FloatArray:
+        """``[H | nu]`` ``[M,N,4]`` of every column at ``p`` [M,1,3]: position Jacobian, innovation.
 
         ``meas`` [N] holds finite values (zeros where unused); RSTD columns are ``d_n - d_ref``
         (the reference column's own row is then zero).
         """
-        d = p - self.col_a
+        g = np.empty((p.shape[0], self.col_a.shape[0], 4))
+        h = g[..., :3]
+        d = np.subtract(p, self.col_a, out=h)
         r = np.sqrt((d * d) @ _ONES3)
-        h = d / r[..., None]
+        np.divide(d, r[..., None], out=h)
         if self.kind == "toa":
-            return meas - r, h
-        if self.kind == "pair":
+            np.subtract(meas, r, out=g[..., 3])
+        elif self.kind == "pair":
             assert self.col_b is not None
             db = p - self.col_b
             rb = np.sqrt((db * db) @ _ONES3)
-            return meas[None] - (r - rb), h - db / rb[..., None]
-        return meas[None] - (r - r[:, ref : ref + 1]), h - h[:, ref : ref + 1]
+            h -= db / rb[..., None]
+            np.subtract(meas, r - rb, out=g[..., 3])
+        else:
+            h -= h[:, ref : ref + 1].copy()
+            np.subtract(meas, r - r[:, ref : ref + 1], out=g[..., 3])
+        return g
 
 
 def _information(
-    h: FloatArray, nu: FloatArray, w: FloatArray, ref_var: float, wsum: float, quad: bool
-) -> tuple[FloatArray, FloatArray | None]:
-    """``[Y | b]`` ``[M,3,4]`` and ``nu^T R^-1 nu`` ``[M]`` of one instance at ``M`` positions.
+    g: FloatArray, w: FloatArray, ref_var: float, wsum: float, out: FloatArray
+) -> None:
+    """Write ``[[Y, b], [b^T, nu^T R^-1 nu]]`` ``[M,4,4]`` of one instance at ``M`` positions.
 
-    ``Y = H^T R^-1 H`` (position block), ``b = H^T R^-1 nu``; ``h`` [M,N,3], ``nu`` [M,N], ``w``
-    [N]: ``1 / var`` of each used measurement, 0 for the others (``wsum`` their sum).
+    ``Y = H^T R^-1 H`` (position block), ``b = H^T R^-1 nu``; ``g`` = ``[H | nu]`` [M,N,4],
+    ``w`` [N]: ``1 / var`` of each used measurement, 0 for the others (``wsum`` their sum).
     ``ref_var`` > 0 (RSTD): ``R = diag(var) + ref_var 11^T``, inverted by Sherman-Morrison; 0:
-    ``R = diag(var)``. ``nu^T R^-1 nu`` only with ``quad`` (else None).
+    ``R = diag(var)``. ``out``: ``[M,4,4]``, C-contiguous.
     """
-    hw = h * w[:, None]
-    yb = hw.transpose(0, 2, 1) @ np.concatenate([h, nu[..., None]], axis=2)
-    nrn = (nu * nu) @ w if quad else None
+    gw = g * w[:, None]
+    np.matmul(gw.transpose(0, 2, 1), g, out=out)
     if ref_var > 0:
-        g = hw.sum(axis=1)  # [M,3]
-        c = 1.0 / ref_var + wsum
-        wn = nu @ w
-        yb[..., :3] -= g[:, :, None] * g[:, None, :] / c
-        yb[..., 3] -= g * (wn / c)[:, None]
-        if nrn is not None:
-            nrn = nrn - wn * wn / c
-    return yb, nrn
+        s = w @ g  # [M,4]: (1^T R_d^-1 [H | nu])
+        out -= s[:, :, None] * (s[:, None, :] / (1.0 / ref_var + wsum))
 
 
 def _info_update(
@@ -317,20 +351,23 @@ def _info_update(
     ``(b^T P_pp (I + Y P_pp)^-1 b - log det(I + Y P_pp)) / 2`` [M], the measurement
     log-likelihood up to ``-nu^T R^-1 nu / 2`` and terms common to all of them.
     """
-    pxp = p[:, :, :3]
     ppp = p[:, :3, :3]
-    a = _EYE3 + yb[..., :3] @ ppp
+    a = yb[..., :3] @ ppp
+    eye = _EYES.get(a.shape[0])
+    if eye is None:
+        eye = _EYES[a.shape[0]] = np.tile(_EYE3, (a.shape[0], 1, 1))
+    a += eye
     z = _solve(a, yb)  # [(I + Y Ppp)^-1 Y | (I + Y Ppp)^-1 b]
     lik = None
     if likelihood:
         m = likelihood
         quad = (yb[:m, :, 3] * (ppp[:m] @ z[:m, :, 3:])[..., 0]).sum(axis=1)
         lik = 0.5 * quad - 0.5 * np.linalg.slogdet(a[:m])[1]
-    x = x + (pxp @ z[..., 3:])[..., 0]
+    t = p[:, :, :3] @ z  # [P E (I + Y Ppp)^-1 Y | gain b]
     # the rows E^T P, not (P E)^T: with these the antisymmetric part of the rounding errors is
     # damped like the covariance itself; with (P E)^T it grew to 1e9 in a few thousand steps
     # on the real UWB flight. Symmetrised where it is output (Tracker.run, the history).
-    return x, p - pxp @ (z[..., :3] @ p[:, :3, :]), lik
+    return x + t[..., 3], p - t[..., :3] @ p[:, :3, :], lik
 
 
 class Tracker:
@@ -385,8 +422,6 @@ class Tracker:
         self.window_bound_step: list[int] = []
         self._lin = _Linear(self.anchors, kind, None) if kind != "pair" else None
         self._fq: dict[float, tuple[FloatArray, FloatArray, FloatArray, FloatArray]] = {}
-        self._zero_t = np.zeros((self.m, 3, 4))
-        self._zero_b = np.zeros((1, 3, 4))
 
     # ------------------------------------------------------------------------------------
     def _init(
@@ -443,7 +478,11 @@ class Tracker:
         self.active = False
 
     def _fq_of(self, dt: float) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """``F``, ``F^T``, every slot's ``Q`` [M+1,6,6] and the modes' transition matrix, cached."""
+        """``(F kron F)^T``, ``F^T``, every slot's ``Q`` and the modes' transition matrix, cached.
+
+        ``vec(F P F^T) = (F kron F) vec(P)`` (row-major ``vec``): the prediction of all slots'
+        covariances is then one 2-D product ``[M+1,36] x [36,36]``.
+        """
         got = self._fq.get(dt)
         if got is None:
             f, qu = transition(dt, 1.0)
@@ -453,8 +492,8 @@ class Tracker:
                 pi = np.array([[1.0 - sw[0], sw[0]], [sw[1], 1.0 - sw[1]]])
             else:
                 pi = np.ones((1, 1))
-            got = (f, np.ascontiguousarray(f.T), qs, pi)
-            if len(self._fq) < 4096:
+            got = (np.ascontiguousarray(np.kron(f, f).T), np.ascontiguousarray(f.T), qs, pi)
+            if len(self._fq) < 1024:
                 self._fq[dt] = got
         return got
 
@@ -462,7 +501,7 @@ class Tracker:
         dt = t_s - self.t_s
         if not dt > 0 or self.t_s == -math.inf:
             return
-        f, ft, qs, pi = self._fq_of(dt)
+        kt, ft, qs, pi = self._fq_of(dt)
         xa, pa = self.xa, self.Pa
         if self.m > 1 and self.active:  # IMM mixing (Blom & Bar-Shalom 1988)
             m = self.m
@@ -475,8 +514,9 @@ class Tracker:
             xa = np.concatenate([x0, xa[m:]])
             pa = np.concatenate([p0, pa[m:]])
             self.mu = c
-        self.xa = xa @ ft
-        self.Pa = f @ pa @ ft + qs
+        s = pa.shape[0]
+        self.xa = xa.dot(ft)
+        self.Pa = pa.reshape(s, 36).dot(kt).reshape(s, 6, 6) + qs
 
     def _merged(self) -> tuple[FloatArray, FloatArray]:
         if self.m == 1:
@@ -490,39 +530,55 @@ class Tracker:
         self,
         meas: FloatArray,
         w: FloatArray,
-        igsdv: FloatArray,
+        gthr: FloatArray,
         sdv: FloatArray,
         n_use: int,
         ref: int,
         ref_var: float,
         wsum: float,
-    ) -> tuple[FloatArray | None, FloatArray | None, int]:
-        """Return the tracker's ``[Y | b]`` after gating, ``nu^T R^-1 nu`` and the kept count.
+        out: FloatArray,
+        w4: FloatArray | None = None,
+    ) -> int:
+        """Write the tracker's information after gating into ``out`` [M,4,4]; the kept count.
 
-        ``[Y | b]`` is None when nothing is kept.
+        ``out`` is ``[[Y, b], [b^T, nu^T R^-1 nu]]`` of each mode (:func:`_information`), left
+        untouched when nothing is kept.
 
         Gated on the most manoeuvring mode's innovation variance (the last; one mode: itself):
         ``nu^2 <= chi2 * S_nn``. Since ``S_nn >= sdv``, all pass when ``nu^2 <= chi2 * sdv``
-        (``igsdv = 1 / (chi2 * sdv)``, 0 where unused), which is checked first.
+        (``gthr = chi2 * sdv``, infinite where unused), which is checked first.
         """
         assert self._lin is not None
-        nu, h = self._lin(self.xa[: self.m, None, :3], meas, ref)
-        nu2 = nu[-1] * nu[-1]
+        m = self.m
+        if m == 1:
+            g = self._lin.one(self.xa[0], meas, ref)
+            gl = g
+        else:
+            g = self._lin(self.xa[:m, None, :3], meas, ref)
+            gl = g[m - 1]
+        nu = gl[:, 3]
+        nu2 = nu * nu
         n_keep = n_use
-        if (nu2 * igsdv).max() > 1.0:
-            hl = h[-1]
-            sd = ((hl @ self.Pa[self.m - 1, :3, :3]) * hl).sum(axis=1) + sdv
-            keep = (nu2 <= self.gate * sd) & (igsdv > 0)
+        if np.count_nonzero(nu2 > gthr):
+            hl = gl[:, :3]
+            sd = ((hl @ self.Pa[m - 1, :3, :3]) * hl).sum(axis=1) + sdv
+            keep = (nu2 <= self.gate * sd) & (w > 0)
             n_keep = int(np.count_nonzero(keep))
             if n_keep < n_use:
                 w = np.where(keep, w, 0.0)
                 wsum = float(w.sum())
         self.counts.measurements += n_use
         self.counts.gated += n_use - n_keep
-        if n_keep == 0:
-            return None, np.zeros(self.m), 0
-        yb, nrn = _information(h, nu, w, ref_var, wsum, self.m > 1)
-        return yb, nrn, n_keep
+        if n_keep:
+            if m == 1:
+                gw = g * w[:, None] if w4 is None or n_keep < n_use else g * w4
+                np.dot(gw.T, g, out=out[0])
+                if ref_var > 0:
+                    s = w.dot(g)
+                    out[0] -= s[:, None] * (s[None, :] / (1.0 / ref_var + wsum))
+            else:
+                _information(g, w, ref_var, wsum, out)
+        return n_keep
 
     def _project(self) -> None:
         """Keep the height within the bounds.
@@ -556,88 +612,117 @@ class Tracker:
         use: NDArray[np.bool_],
         ref: int,
         *,
-        prepared: tuple[FloatArray, FloatArray, FloatArray, int, float, float] | None = None,
         bound_info: FloatArray | None = None,
     ) -> int:
         """Process one instance; returns the measurements used (0 when none, -1 not tracking).
 
-        ``meas``, ``var``, ``use`` [N]. ``prepared``: ``(w, igsdv, sdv, n_use, ref_var, wsum)`` as
-        :meth:`run` makes them for a whole batch (``meas`` then 0 where unused, ``use`` without
-        the RSTD reference); computed here when None. ``bound_info`` (``[Y | 0]`` [1,3,4] at the
-        true position) advances the posterior CRB.
+        ``meas``, ``var``, ``use`` [N]. ``bound_info`` (``Y`` [3,3] of the measurements at the
+        true position) advances the posterior CRB. :meth:`run` prepares a whole batch at once and
+        calls :meth:`_step` directly.
+        """
+        use = use & np.isfinite(meas) & np.isfinite(var) & (var > 0)
+        ref_var = 0.0
+        if self.kind == "rstd":  # the reference's share of the variance; its flag is not used
+            rv = float(var[ref])
+            ref_var = rv if math.isfinite(rv) and rv > 0 else 0.0
+            use = use.copy()
+            use[ref] = False
+            if not ref_var > 0:
+                use = np.zeros_like(use)
+        var = np.where(use, var, 1.0)
+        w = np.where(use, 1.0 / var, 0.0)
+        sdv = var + ref_var
+        blk = np.zeros((self.m + 1, 4, 4))
+        if bound_info is not None:
+            blk[self.m, :3, :3] = bound_info
+        return self._step(
+            t_ns,
+            t_s,
+            np.where(use, meas, 0.0),
+            w,
+            np.where(use, self.gate * sdv, np.inf),
+            sdv,
+            int(use.sum()),
+            ref,
+            ref_var,
+            float(w.sum()),
+            var,
+            use,
+            blk,
+            bound_info is not None,
+        )
+
+    def _step(
+        self,
+        t_ns: int,
+        t_s: float,
+        meas: FloatArray,
+        w: FloatArray,
+        gthr: FloatArray,
+        sdv: FloatArray,
+        n_use: int,
+        ref: int,
+        ref_var: float,
+        wsum: float,
+        var: FloatArray,
+        use: NDArray[np.bool_],
+        blk: FloatArray,
+        has_bound: bool,
+        w4: FloatArray | None = None,
+    ) -> int:
+        """Process one prepared instance (see :meth:`run`); the return value as :meth:`step`.
+
+        ``meas`` 0 where unused; ``w`` ``1 / var`` (0 where unused); ``gthr`` the gate's
+        ``chi2 * sdv`` (infinite where unused); ``sdv`` each measurement's noise variance in the
+        innovation; ``var``, ``use``: for a (re)start. ``blk`` [M+1,4,4]: zeros, with the bound's
+        information at the truth in the last slot when ``has_bound``; the tracker's
+        information is written into the other slots. ``w4`` [N,4]: ``w`` in every column (one
+        mode only; None: formed from ``w``).
         """
         if t_ns <= self.t_ns:
             self.counts.skipped_instances += 1
             return -2
-        if prepared is None:
-            use = use & np.isfinite(meas) & np.isfinite(var) & (var > 0)
-            ref_var = 0.0
-            if self.kind == "rstd":  # the reference's share of the variance; its flag is not used
-                rv = float(var[ref])
-                ref_var = rv if math.isfinite(rv) and rv > 0 else 0.0
-                use = use.copy()
-                use[ref] = False
-                if not ref_var > 0:
-                    use = np.zeros_like(use)
-            var = np.where(use, var, 1.0)
-            w = np.where(use, 1.0 / var, 0.0)
-            sdv = var + ref_var
-            prepared = (
-                w,
-                np.where(use, 1.0 / (self.gate * sdv), 0.0),
-                sdv,
-                int(use.sum()),
-                ref_var,
-                float(w.sum()),
-            )
-            meas = np.where(use, meas, 0.0)
-        w, igsdv, sdv, n_use, ref_var, wsum = prepared
         self.counts.instances += 1
+        m = self.m
         if self.active and t_s - self.t_s > self.cfg.gap_s:
             self.counts.reinit_gap += 1
             self._deactivate()
         was_active = self.active
         self._predict(t_s)
-        if bound_info is not None and not self.b_on:  # the bound starts at its prior
+        if has_bound and not self.b_on:  # the bound starts at its prior
             pa = self.Pa.copy()
-            pa[self.m] = np.diag(np.square(PCRB_PRIOR_SIGMA))
+            pa[m] = np.diag(np.square(PCRB_PRIOR_SIGMA))
             self.Pa = pa
             self.b_on = True
         used = -1
-        yb_t: FloatArray | None = None
-        nrn = None
         if was_active:
             if n_use:
-                yb_t, nrn, used = self._gate(meas, w, igsdv, sdv, n_use, ref, ref_var, wsum)
+                used = self._gate(meas, w, gthr, sdv, n_use, ref, ref_var, wsum, blk[:m], w4)
         elif n_use and self._init(meas, var, use, ref, ref_var):
             used = n_use
-        if yb_t is not None or bound_info is not None:
-            yb = np.concatenate(
-                [
-                    self._zero_t if yb_t is None else yb_t,
-                    self._zero_b if bound_info is None else bound_info,
-                ]
-            )
+        upd = was_active and used > 0
+        if upd or has_bound:
             self.xa, self.Pa, lik = _info_update(
-                self.xa, self.Pa, yb, self.m if yb_t is not None and self.m > 1 else 0
+                self.xa, self.Pa, blk[:, :3, :], m if upd and m > 1 else 0
             )
-            if lik is not None and nrn is not None:
-                lw = lik - 0.5 * nrn
+            if lik is not None:
+                lw = lik - 0.5 * blk[:m, 3, 3]
                 mu = self.mu * np.exp(lw - lw.max())
                 self.mu = mu / mu.sum()
-            if bound_info is not None:
+            if has_bound:
                 self.b_t = t_s
                 if self.b_history is not None:
-                    self.b_history.append((t_s, self.Pa[self.m][_TRI].copy()))
-            if yb_t is not None:
+                    self.b_history.append((t_s, self.Pa[m][_TRI].copy()))
+            if upd:
                 self._project()
         if was_active:
             if used == 0:
                 self.bad_run += 1
             elif used > 0:
                 self.bad_run = 0
-            p = self.Pa[self.m - 1]
-            sig = math.sqrt(max(float(p[0, 0] + p[1, 1] + p[2, 2]), 0.0))
+            pa = self.Pa
+            o = (m - 1) * 36
+            sig = math.sqrt(max(pa.item(o) + pa.item(o + 7) + pa.item(o + 14), 0.0))
             if (
                 self.bad_run >= self.cfg.divergence_instances
                 or not sig <= self.cfg.max_position_sigma_m
@@ -646,7 +731,8 @@ class Tracker:
                 self._deactivate()
                 used = -1
         self.t_ns, self.t_s = t_ns, t_s
-        self._record()
+        if self.history is not None:
+            self._record()
         return used
 
     def coast_to(self, t_ns: int, t_s: float) -> None:
@@ -664,7 +750,7 @@ class Tracker:
         ref: NDArray[np.int64],
         ref_var: FloatArray,
     ) -> FloatArray:
-        """``[Y | 0]`` of the measurements at the true positions ``truth`` [B,K,3], ``[B,K,1,3,4]``."""
+        """``Y`` of the measurements at the true positions ``truth`` [B,K,3], ``[B,K,3,3]``."""
         assert self._lin is not None
         d = truth[:, :, None, :] - self._lin.col_a[None, None]
         h = d / np.sqrt(np.sum(d * d, axis=3))[..., None]
@@ -684,9 +770,7 @@ class Tracker:
             y = y - np.where(c > 0, 1.0 / np.where(c > 0, c, 1.0), 0.0)[..., None, None] * (
                 g[..., :, None] * g[..., None, :]
             )
-        out = np.zeros((*y.shape[:2], 1, 3, 4))
-        out[:, :, 0, :, :3] = y
-        return out
+        return np.asarray(y, dtype=np.float64)
 
     def run(
         self,
@@ -728,19 +812,21 @@ class Tracker:
         var1 = np.where(use_all, var_m2, 1.0)
         w_all = np.where(use_all, 1.0 / var1, 0.0)
         sdv_all = var1 + ref_var[..., None]
-        igsdv_all = np.where(use_all, 1.0 / (self.gate * sdv_all), 0.0)
+        gthr_all = np.where(use_all, self.gate * sdv_all, np.inf)
         meas0 = np.where(use_all, meas_m, 0.0)
         n_use: list[list[int]] = use_all.sum(axis=2).tolist()
         wsum: list[list[float]] = w_all.sum(axis=2).tolist()
         truth_ok: NDArray[np.bool_] = np.zeros((b, k), dtype=bool)
         if truth_pos_m is not None:
             truth_ok = np.asarray(np.isfinite(truth_pos_m).all(axis=2), dtype=bool)
-        y_b = None
+        # per instance: the tracker's information goes into slots :M, the bound's is in slot M
+        blk_all = np.zeros((b, k, self.m + 1, 4, 4))
         if truth_pos_m is not None and truth_ok.any():
             assert self._lin is not None
             y_b = self._bound_information(
                 np.where(truth_ok[..., None], truth_pos_m, 0.0), w_all, ref, ref_var
             )
+            blk_all[:, :, self.m, :3, :3] = np.where(truth_ok[..., None, None], y_b, 0.0)
         t_list = t_ns.tolist()
         ts_list = t_s.tolist()
         ref_list = ref.tolist()
@@ -750,9 +836,11 @@ class Tracker:
         ps = np.full((b, 6, 6), np.nan)
         pb = np.full((b, 3, 3), np.nan)
         n_used = np.zeros(b, dtype=np.int64)
+        w4_all = np.repeat(w_all[..., None], 4, axis=3) if self.m == 1 else None
+        step = self._step
         for wi in range(b):
             r = ref_list[wi]
-            last_used = 0
+            got = 0
             tw, tsw, tok, nu_w, ws_w, rv_w = (
                 t_list[wi],
                 ts_list[wi],
@@ -761,26 +849,35 @@ class Tracker:
                 wsum[wi],
                 rv_list[wi],
             )
+            mw, ww, gw, sw, vw, uw, bw = (
+                meas0[wi],
+                w_all[wi],
+                gthr_all[wi],
+                sdv_all[wi],
+                var1[wi],
+                use_all[wi],
+                blk_all[wi],
+            )
+            w4w = w4_all[wi] if w4_all is not None else None
             for i in range(k):
-                got = self.step(
+                got = step(
                     tw[i],
                     tsw[i],
-                    meas0[wi, i],
-                    var1[wi, i],
-                    use_all[wi, i],
+                    mw[i],
+                    ww[i],
+                    gw[i],
+                    sw[i],
+                    nu_w[i],
                     r,
-                    prepared=(
-                        w_all[wi, i],
-                        igsdv_all[wi, i],
-                        sdv_all[wi, i],
-                        nu_w[i],
-                        rv_w[i],
-                        ws_w[i],
-                    ),
-                    bound_info=y_b[wi, i] if y_b is not None and tok[i] else None,
+                    rv_w[i],
+                    ws_w[i],
+                    vw[i],
+                    uw[i],
+                    bw[i],
+                    tok[i],
+                    None if w4w is None else w4w[i],
                 )
-                if i == k - 1:
-                    last_used = max(got, 0)
+            last_used = max(got, 0)
             if tw[-1] > self.t_ns:
                 self.coast_to(tw[-1], tsw[-1])
             ok_b = self.b_on and tok[-1] and self.b_t == tsw[-1]
