@@ -243,3 +243,56 @@ def test_real_flight_tracks_nearly_every_window(tmp_path: Path) -> None:
     rows = {x["chain_id"]: x for x in json.loads(r.stdout)["rows"]}
     assert rows["track"]["solved"] / rows["track"]["windows"] >= 0.99
     assert rows["track"]["err_3d_m_median"] < 0.5
+
+
+@pytest.mark.parametrize("kind", ["toa", "rstd"])
+@pytest.mark.parametrize("hop", [0, 2])
+def test_the_one_mode_fast_path_equals_the_general_step(kind: str, hop: int) -> None:
+    """The joint 13-state path of the CV tracker gives the general step's results (1e-9).
+
+    The flight has a 2 s hole (a restart after the gap), batches of 64 windows, overlapping
+    windows with ``hop`` 2 (skipped instances), and instances the gate check sends to the general
+    path; the bound runs along.
+    """
+    opts: dict[str, object] = {"n_windows": 220, "seed": 3, "kind": kind}
+    if hop:
+        opts["hop"] = hop
+    sim, batch = _flight(**opts)
+    hole = 20 if not hop else 40  # windows: 2 s at hop K = 5, 1.6 s at hop 2 (20 ms a step)
+    batch = batch.take(np.r_[0:90, 90 + hole : len(batch)])
+    dep = sim.deployment
+    prep = prepare(batch, dep, CFG)
+    out = []
+    for fast in (True, False):
+        tr = track.Tracker(dep.positions_m, batch.kind, None, tracker_solver_kwargs(dep, CFG))
+        tr.use_fast = fast
+        got = []
+        for a in range(0, len(batch), 64):
+            sl = slice(a, a + 64)
+            fx, pcrb = tr.run(
+                prep.meas_m[sl],
+                prep.var_m2[sl],
+                prep.valid[sl],
+                batch.t_ns[sl],
+                batch.ref[sl],
+                None,
+                batch.truth_pos_m[sl],
+            )
+            got.append((fx, pcrb))
+        assert bool(tr._fq13) == fast  # noqa: SLF001 - the fast path ran (or did not)
+        out.append((tr.counts, got))
+    (c_fast, f_fast), (c_slow, f_slow) = out
+    assert c_fast == c_slow
+    assert c_fast.reinit_gap == 1 and c_fast.gated > 0
+    if hop:
+        assert c_fast.skipped_instances > 0
+    for (fa, pa), (fb, pb) in zip(f_fast, f_slow, strict=True):
+        np.testing.assert_array_equal(fa.status, fb.status)
+        np.testing.assert_array_equal(fa.n_used, fb.n_used)
+        for xa, xb in (
+            (fa.position_m, fb.position_m),
+            (fa.covariance_m2, fb.covariance_m2),
+            (fa.velocity_mps, fb.velocity_mps),
+            (pa, pb),
+        ):
+            np.testing.assert_allclose(xa, xb, rtol=1e-9, atol=1e-12)

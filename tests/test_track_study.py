@@ -58,7 +58,10 @@ def test_pcrb_rows_sit_beside_the_tracker_rows(result: ev.StudyResult) -> None:
         # (1.01 measured at 300 runs, docs/tracking.md), far from the window bounds
         ratio = float(_row(result, mid)["norm_rmse"]) / float(b["norm_err"])  # type: ignore[arg-type]
         assert math.isfinite(ratio) and 0.6 < ratio < 1.6, ratio
-    # one bound for both motion models: the CV model's
-    np.testing.assert_array_equal(
-        result.errors[(SC30.name, "pcrb-track", 5)], result.errors[(SC30.name, "pcrb-track-imm", 5)]
+    # one bound for both motion models: the CV model's (computed by the one-mode fast path for
+    # CV and by the stacked path for the IMM, so equal to rounding)
+    np.testing.assert_allclose(
+        result.errors[(SC30.name, "pcrb-track", 5)],
+        result.errors[(SC30.name, "pcrb-track-imm", 5)],
+        rtol=1e-12,
     )

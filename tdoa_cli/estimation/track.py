@@ -227,6 +227,12 @@ _EYE3 = np.eye(3)
 _ONES3 = np.ones(3)
 _XYZ = np.array([1.0, 1.0, 1.0, 0.0])
 _EYES: dict[int, FloatArray] = {}  # I_3 stacked S times (a same-shape add is cheaper)
+#: The one-mode tracker's joint state (:meth:`Tracker._fast`): the track's and the bound's state
+#: in one 13-vector ``[p_track, 0, p_bound, v_track, v_bound]``; index 3 is a dummy that stays
+#: 0 with zero variance, so the 7 x 7 position block carries ``b`` in its column 3.
+_I13 = (np.array([0, 1, 2, 7, 8, 9]), np.array([4, 5, 6, 10, 11, 12]))
+_IX13 = (np.ix_(_I13[0], _I13[0]), np.ix_(_I13[1], _I13[1]))
+_EYE7 = np.eye(7)
 
 
 def _solve_np(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -422,6 +428,14 @@ class Tracker:
         self.window_bound_step: list[int] = []
         self._lin = _Linear(self.anchors, kind, None) if kind != "pair" else None
         self._fq: dict[float, tuple[FloatArray, FloatArray, FloatArray, FloatArray]] = {}
+        self._fq13: dict[float, tuple[FloatArray, FloatArray, FloatArray]] = {}
+        self._gap_s = self.cfg.gap_s
+        #: use the one-mode fast path (:meth:`_fast`) where it applies (False: tests compare)
+        self.use_fast = True
+        self._max_var = self.cfg.max_position_sigma_m**2
+        #: the joint 13-state ``(x, P)`` of the one-mode fast path while it is current (then
+        #: ``xa``, ``Pa`` are stale; :meth:`_sync` writes them back)
+        self._j13: tuple[FloatArray, FloatArray] | None = None
 
     # ------------------------------------------------------------------------------------
     def _init(
@@ -620,6 +634,7 @@ class Tracker:
         true position) advances the posterior CRB. :meth:`run` prepares a whole batch at once and
         calls :meth:`_step` directly.
         """
+        self._sync()
         use = use & np.isfinite(meas) & np.isfinite(var) & (var > 0)
         ref_var = 0.0
         if self.kind == "rstd":  # the reference's share of the variance; its flag is not used
@@ -735,8 +750,114 @@ class Tracker:
             self._record()
         return used
 
+    def _sync(self) -> None:
+        """Write the fast path's joint state back into ``xa``, ``Pa`` (when it is current)."""
+        if self._j13 is not None:
+            x, p = self._j13
+            self.xa = np.stack([x[_I13[0]], x[_I13[1]]])
+            self.Pa = np.stack([p[_IX13[0]], p[_IX13[1]]])
+            self._j13 = None
+
+    def _fast(
+        self,
+        t_ns: int,
+        t_s: float,
+        meas: FloatArray,
+        w4: FloatArray,
+        gthr: FloatArray,
+        n_use: int,
+        ref: int,
+        ref_var: float,
+        wsum: float,
+        w: FloatArray,
+        blk7: FloatArray,
+        has_bound: bool,
+    ) -> bool:
+        """One instance of the one-mode tracker in the common case, on the joint 13-state.
+
+        The same algebra as :meth:`_step` (prediction, gate check, information update, height
+        projection, divergence check) for an active track, a later instance within the gap,
+        usable measurements none of which the gate check flags, and a bound already started
+        (or none); returns False (nothing changed) otherwise, and :meth:`_step` takes it. The
+        track and the bound are one 13 x 13 block-diagonal covariance, so each product is one
+        2-D call (NumPy's stacked products cost ~2.5 us each, a 2-D ``dot`` ~1 us). ``blk7``
+        [7,7]: the bound's ``Y`` in ``[4:7, 4:7]`` (when ``has_bound``), zeros elsewhere; the
+        track's ``[Y | b]`` is written into ``[0:3, 0:4]``.
+        """
+        dt = t_s - self.t_s
+        if not (
+            t_ns > self.t_ns
+            and 0 < dt <= self._gap_s
+            and self.active
+            and n_use
+            and (self.b_on or not has_bound)
+        ):
+            return False
+        j = self._j13
+        if j is None:
+            x = np.zeros(13)
+            p = np.zeros((13, 13))
+            for s in (0, 1):
+                x[_I13[s]] = self.xa[s]
+                p[_IX13[s]] = self.Pa[s]
+        else:
+            x, p = j
+        got = self._fq13.get(dt)
+        if got is None:
+            f, qu = transition(dt, 1.0)
+            f13 = np.zeros((13, 13))
+            q13 = np.zeros((13, 13))
+            for s in (0, 1):
+                f13[_IX13[s]] = f
+                q13[_IX13[s]] = self._psd_all[s] * qu
+            got = (f13, np.ascontiguousarray(f13.T), q13)
+            if len(self._fq13) < 1024:
+                self._fq13[dt] = got
+        f13, f13t, q13 = got
+        x = f13.dot(x)
+        p = f13.dot(p).dot(f13t) + q13
+        assert self._lin is not None
+        g = self._lin.one(x, meas, ref)  # x[3] (the dummy) fills the unused 4th entry
+        nu = g[:, 3]
+        if np.count_nonzero(nu * nu > gthr):  # the gate must look closer: the general path
+            return False
+        if ref_var > 0:
+            info = (g * w4).T.dot(g)
+            s = w.dot(g)
+            info -= s[:, None] * (s[None, :] / (1.0 / ref_var + wsum))
+            blk7[:3, :4] = info[:3]
+        else:
+            blk7[:3, :4] = (g[:, :3] * w4[:, :3]).T.dot(g)
+        a = blk7.dot(p[:7, :7])
+        a += _EYE7
+        z = _solve(a, blk7)
+        t = p[:, :7].dot(z)
+        x += t[:, 3]
+        p -= t.dot(p[:7, :])
+        c = self.counts
+        c.instances += 1
+        c.measurements += n_use
+        lo, hi = self.bounds
+        zz = x.item(2)
+        if zz < lo or zz > hi:  # the projection of _project, on the track's part
+            i0 = _I13[0]
+            col = p[i0, 2]
+            x[i0] -= col * (zz - (lo if zz < lo else hi)) / col[2]
+        self.bad_run = 0
+        self.t_ns = t_ns
+        self.t_s = t_s
+        if has_bound:
+            self.b_t = t_s
+        self._j13 = (x, p)
+        if not p.item(0) + p.item(14) + p.item(28) <= self._max_var:
+            self._sync()
+            self.counts.reinit_divergence += 1
+            self._deactivate()
+        return True
+
     def coast_to(self, t_ns: int, t_s: float) -> None:
         """Predict the state to a window's time when its latest instance was already seen or empty."""
+        self._sync()
         if (self.active or self.b_on) and t_s > self.t_s:
             self._predict(t_s)
             self.t_s = t_s
@@ -838,6 +959,10 @@ class Tracker:
         n_used = np.zeros(b, dtype=np.int64)
         w4_all = np.repeat(w_all[..., None], 4, axis=3) if self.m == 1 else None
         step = self._step
+        fast = self.use_fast and self.m == 1 and self.history is None and self.b_history is None
+        if fast:
+            b7_all = np.zeros((b, k, 7, 7))
+            b7_all[:, :, 4:7, 4:7] = blk_all[:, :, 1, :3, :3]
         for wi in range(b):
             r = ref_list[wi]
             got = 0
@@ -859,7 +984,27 @@ class Tracker:
                 blk_all[wi],
             )
             w4w = w4_all[wi] if w4_all is not None else None
+            b7w = b7_all[wi] if fast else None
             for i in range(k):
+                if fast:
+                    assert w4w is not None and b7w is not None
+                    if self._fast(
+                        tw[i],
+                        tsw[i],
+                        mw[i],
+                        w4w[i],
+                        gw[i],
+                        nu_w[i],
+                        r,
+                        rv_w[i],
+                        ws_w[i],
+                        ww[i],
+                        b7w[i],
+                        tok[i],
+                    ):
+                        got = nu_w[i] if self.active else -1
+                        continue
+                    self._sync()
                 got = step(
                     tw[i],
                     tsw[i],
@@ -881,20 +1026,25 @@ class Tracker:
             if tw[-1] > self.t_ns:
                 self.coast_to(tw[-1], tsw[-1])
             ok_b = self.b_on and tok[-1] and self.b_t == tsw[-1]
+            j13 = self._j13
             if ok_b:
-                pb[wi] = self.Pa[self.m, :3, :3]
+                pb[wi] = self.Pa[self.m, :3, :3] if j13 is None else j13[1][4:7, 4:7]
             if self.b_history is not None:
                 self.window_bound_step.append(len(self.b_history) - 1 if ok_b else -1)
             if self.history is not None:
                 self.window_step.append(len(self.history.t_s) - 1 if self.active else -1)
             if not self.active:
                 continue
-            if self.m == 1:
+            if j13 is not None:
+                xs[wi] = j13[0][_I13[0]]
+                ps[wi] = j13[1][_IX13[0]]
+            elif self.m == 1:
                 xs[wi] = self.xa[0]
                 ps[wi] = self.Pa[0]
             else:
                 xs[wi], ps[wi] = self._merged()
             n_used[wi] = last_used
+        self._sync()
         ok = np.isfinite(xs[:, 0])
         status = np.where(ok, STATUS_CONVERGED, STATUS_FAILED).astype(np.int64)
         pos = xs[:, :3].copy()
@@ -904,7 +1054,6 @@ class Tracker:
         res = self._residual_rms(pos, meas_m[:, -1], var_m2[:, -1], use_all[:, -1], ref)
         fixes = Fixes(pos, cov, res, np.zeros(b, dtype=np.int64), status, n_used, xs[:, 3:].copy())
         return fixes, pcrb
-
 
     def _residual_rms(
         self,
