@@ -276,6 +276,7 @@ class _Linear:
         self.n = n
         self.idx4 = np.tile(np.arange(4), n)  # the state's [x, y, z, vx] for every column
         self.rep4 = np.repeat(np.arange(n), 4)
+        self.sum4 = np.kron(np.eye(n), _XYZ[:, None])  # [4N, N]: x^2 + y^2 + z^2 of each column
         self.a4 = np.concatenate([self.col_a, np.zeros((n, 1))], axis=1).ravel()
         self.b4: FloatArray | None = None
         if self.col_b is not None:
@@ -286,18 +287,17 @@ class _Linear:
 
         The same values as :meth:`__call__` for one position, with fewer and cheaper calls.
         """
-        n = self.n
         xf = x.take(self.idx4)
         d = xf - self.a4
-        r = np.sqrt((d * d).reshape(n, 4).dot(_XYZ))
-        g: FloatArray = (d / r.take(self.rep4)).reshape(n, 4)
+        r = np.sqrt((d * d).dot(self.sum4))
+        g: FloatArray = (d / r.take(self.rep4)).reshape(self.n, 4)
         if self.kind == "toa":
             g[:, 3] = meas - r
         elif self.kind == "pair":
             assert self.b4 is not None
             db = xf - self.b4
-            rb = np.sqrt((db * db).reshape(n, 4).dot(_XYZ))
-            g -= (db / rb.take(self.rep4)).reshape(n, 4)
+            rb = np.sqrt((db * db).dot(self.sum4))
+            g -= (db / rb.take(self.rep4)).reshape(self.n, 4)
             g[:, 3] = meas - (r - rb)
         else:
             g -= g[ref].copy()
@@ -821,13 +821,11 @@ class Tracker:
         nu = g[:, 3]
         if np.count_nonzero(nu * nu > gthr):  # the gate must look closer: the general path
             return False
+        info = (g * w4).T.dot(g)
         if ref_var > 0:
-            info = (g * w4).T.dot(g)
             s = w.dot(g)
             info -= s[:, None] * (s[None, :] / (1.0 / ref_var + wsum))
-            blk7[:3, :4] = info[:3]
-        else:
-            blk7[:3, :4] = (g[:, :3] * w4[:, :3]).T.dot(g)
+        blk7[:3, :4] = info[:3]
         a = blk7.dot(p[:7, :7])
         a += _EYE7
         z = _solve(a, blk7)
@@ -963,6 +961,12 @@ class Tracker:
         if fast:
             b7_all = np.zeros((b, k, 7, 7))
             b7_all[:, :, 4:7, 4:7] = blk_all[:, :, 1, :3, :3]
+        # windows that end on the fast path: their joint state, unpacked after the loop
+        nf = b if fast else 0
+        x13s = np.zeros((nf, 13))
+        p13s = np.zeros((nf, 13, 13))
+        on13 = np.zeros(b, dtype=bool)
+        b13 = np.zeros(b, dtype=bool)
         for wi in range(b):
             r = ref_list[wi]
             got = 0
@@ -1027,24 +1031,32 @@ class Tracker:
                 self.coast_to(tw[-1], tsw[-1])
             ok_b = self.b_on and tok[-1] and self.b_t == tsw[-1]
             j13 = self._j13
-            if ok_b:
-                pb[wi] = self.Pa[self.m, :3, :3] if j13 is None else j13[1][4:7, 4:7]
+            if j13 is not None:
+                x13s[wi] = j13[0]
+                p13s[wi] = j13[1]
+                on13[wi] = self.active
+                b13[wi] = ok_b
+            elif ok_b:
+                pb[wi] = self.Pa[self.m, :3, :3]
             if self.b_history is not None:
                 self.window_bound_step.append(len(self.b_history) - 1 if ok_b else -1)
             if self.history is not None:
                 self.window_step.append(len(self.history.t_s) - 1 if self.active else -1)
             if not self.active:
                 continue
-            if j13 is not None:
-                xs[wi] = j13[0][_I13[0]]
-                ps[wi] = j13[1][_IX13[0]]
-            elif self.m == 1:
-                xs[wi] = self.xa[0]
-                ps[wi] = self.Pa[0]
-            else:
-                xs[wi], ps[wi] = self._merged()
+            if j13 is None:
+                if self.m == 1:
+                    xs[wi] = self.xa[0]
+                    ps[wi] = self.Pa[0]
+                else:
+                    xs[wi], ps[wi] = self._merged()
             n_used[wi] = last_used
         self._sync()
+        if on13.any() or b13.any():
+            i0 = _I13[0]
+            xs[on13] = x13s[on13][:, i0]
+            ps[on13] = p13s[on13][:, i0[:, None], i0[None, :]]
+            pb[b13] = p13s[b13, 4:7, 4:7]
         ok = np.isfinite(xs[:, 0])
         status = np.where(ok, STATUS_CONVERGED, STATUS_FAILED).astype(np.int64)
         pos = xs[:, :3].copy()
