@@ -26,9 +26,13 @@ measurement was gated out, or when the position standard deviation exceeds
 
 The motion model is one constant-velocity model or an IMM of two (``TrackConfig.motion_model``);
 pair logs are tracked with the difference of two ranges as the measurement. The posterior CRB at
-the truth (when the batch has truth) shares the tracker's state array, so each instance costs one
-batched prediction and one batched update (a fixed ~30 NumPy calls whatever N; docs/tracking.md,
-"Speed"); the flights of a study are run one after the other.
+the truth (when the batch has truth) shares the tracker's state, so each instance costs one
+prediction and one update of both. Two implementations of that step give the same results to
+rounding: the general one (:meth:`Tracker._step`, stacked ``[M+1,6,6]`` arrays; the IMM, the
+smoother's recording pass, restarts and gating) and the one-mode fast path
+(:meth:`Tracker._fast`, the track and the bound as one block-diagonal 13-state, 2-D products
+only), which takes nearly every instance of a CV track (docs/tracking.md, "The tracker",
+"Speed"). The flights of a study are run one after the other.
 """
 
 from __future__ import annotations
