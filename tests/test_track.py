@@ -296,3 +296,22 @@ def test_the_one_mode_fast_path_equals_the_general_step(kind: str, hop: int) -> 
             (pa, pb),
         ):
             np.testing.assert_allclose(xa, xb, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("p", [0.5, 0.9, 0.95, 0.99, 0.997, 0.999, 0.9999, 0.999999])
+def test_gate_is_scipy_chi2_quantile_to_the_bit(p: float) -> None:
+    """The gate is computed without scipy.stats; it must be SciPy's chi2.ppf(p, 1) exactly."""
+    assert track.TrackConfig(gate_probability=p).gate_chi2 == float(chi2.ppf(p, 1))
+
+
+def test_denoise_does_not_import_scipy_stats() -> None:
+    """``scipy.stats`` costs ~0.8 CPU s to import; a denoise of any chain must not pay it."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, tdoa_cli.analysis.denoise, tdoa_cli.estimation.track;"
+        "print('scipy.stats' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

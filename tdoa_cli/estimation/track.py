@@ -44,7 +44,6 @@ from typing import Any, Literal, cast
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2
 
 from tdoa_cli.errors import ConfigError
 from tdoa_cli.estimation import solve
@@ -116,8 +115,14 @@ class TrackConfig:
 
     @property
     def gate_chi2(self) -> float:
-        """The chi-square (1 degree of freedom) gate of one innovation at ``gate_probability``."""
-        return float(chi2.ppf(self.gate_probability, 1))
+        """The chi-square (1 degree of freedom) gate of one innovation at ``gate_probability``.
+
+        ``2 gammaincinv(1/2, p)``: the quantile SciPy's ``chi2.ppf(p, 1)`` computes, to the bit,
+        without importing ``scipy.stats`` (about 0.8 CPU s at every ``denoise`` start).
+        """
+        from scipy.special import gammaincinv
+
+        return float(2.0 * gammaincinv(0.5, self.gate_probability))
 
     @property
     def psds(self) -> FloatArray:
