@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from click.testing import CliRunner
 from conftest import toy_batch, toy_deployment
 
 from tdoa_cli.cli import registry
+from tdoa_cli.cli.main import main
 from tdoa_cli.errors import ConfigError
 from tdoa_cli.estimation.pipeline import BASELINE, PipelineConfig, prepare, run_chain
 from tdoa_cli.model import quality
@@ -166,25 +165,16 @@ def test_real_flight_log_weights_beat_equal_weights(tmp_path: Path) -> None:
     from tdoa_cli.io.stream import read_segments
 
     mcap = tmp_path / "twr.mcap"
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    subprocess.run(
+    # in this process: the point is the imported log, not the command's process
+    res = CliRunner().invoke(
+        main,
         [
-            sys.executable,
-            "-m",
-            "tdoa_cli.cli.main",
-            "-q",
-            "import",
-            str(FLIGHT / "measurements.csv"),
-            "-d",
-            str(FLIGHT / "deployment.csv"),
-            "-t",
-            str(FLIGHT / "truth.csv"),
-            "-o",
-            str(mcap),
+            *("-q", "import", str(FLIGHT / "measurements.csv")),
+            *("-d", str(FLIGHT / "deployment.csv"), "-t", str(FLIGHT / "truth.csv")),
+            *("-o", str(mcap)),
         ],
-        check=True,
-        env=env,
     )
+    assert res.exit_code == 0, res.output
     med = {}
     with open_input(str(mcap)) as log:
         for seg in read_segments(log, batch_windows=4096):
