@@ -155,20 +155,51 @@ def _quiet_exit_on_broken_pipe() -> None:
 _STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
-def start_library_threads() -> None:
-    """Import numpy and scipy with the stop signals blocked.
+def _load_scipy_blas() -> bool:
+    """Load scipy's own OpenBLAS library, without importing scipy; False if it is not found.
 
-    Their OpenBLAS builds start a thread pool each; the pool threads inherit the block, so a
-    signal is always delivered to the main thread. Without this, a Ctrl-C or SIGTERM could land on
-    a pool thread while the main thread waits in a blocking read of a pipe (``tdoa denoise -``),
-    and the command would not stop until more input came.
+    A scipy wheel ships it as ``scipy.libs/libscipy_openblas*.so`` and links its extension
+    modules to it by that name (its SONAME), so the dynamic loader reuses the loaded library
+    when scipy is imported later: its thread pool starts here, once. Loading the library costs
+    about 0.03 s of CPU, importing ``scipy.special`` for it about 0.3 s, in every command that
+    never needs scipy (``info``, ``report``, ``export``).
+    """
+    import ctypes
+    import glob
+    import importlib.util
+
+    spec = importlib.util.find_spec("scipy")
+    if spec is None or spec.origin is None:
+        return False
+    site = os.path.dirname(os.path.dirname(spec.origin))
+    found = glob.glob(os.path.join(glob.escape(site), "scipy.libs", "libscipy_openblas*.so*"))
+    if len(found) != 1:
+        return False
+    try:
+        ctypes.CDLL(found[0])
+    except OSError:
+        return False
+    return True
+
+
+def start_library_threads() -> None:
+    """Start numpy's and scipy's BLAS thread pools with the stop signals blocked.
+
+    Their OpenBLAS builds start a thread pool each when loaded; the pool threads inherit the
+    block, so a signal is always delivered to the main thread. Without this, a Ctrl-C or SIGTERM
+    could land on a pool thread while the main thread waits in a blocking read of a pipe
+    (``tdoa denoise -``), and the command would not stop until more input came. scipy's library
+    is loaded without importing scipy (:func:`_load_scipy_blas`), or, where it is not found,
+    by importing ``scipy.special``.
     """
     if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
         return
     old = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
     try:
         import numpy  # noqa: F401
-        import scipy.special  # noqa: F401  (scipy's own OpenBLAS)
+
+        if not _load_scipy_blas():
+            import scipy.special  # noqa: F401  (scipy's own OpenBLAS)
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
