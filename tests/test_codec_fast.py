@@ -9,9 +9,9 @@ and on seeded random damage.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import json
+import pickle
 from pathlib import Path
 from typing import Any
 
@@ -47,21 +47,11 @@ def assert_same_batches(got: list[WindowBatch], ref: list[WindowBatch]) -> None:
                 assert u == v, f.name
 
 
-_ATOMS = (str, int, float, bool, type(None))
-
-
 def clone(x: Any) -> Any:
-    """A deep copy of a decoded JSON value (lists and dicts copied, scalars shared), as
-    ``copy.deepcopy`` but several times faster; anything else goes to ``copy.deepcopy``. The
-    messages here come from ``json.loads`` and hold no object twice, so no sharing is lost."""
-    t = type(x)
-    if t is list:
-        return [clone(v) for v in x]
-    if t is dict:
-        return {k: clone(v) for k, v in x.items()}
-    if t in _ATOMS:
-        return x
-    return copy.deepcopy(x)
+    """A deep copy of a (possibly damaged) decoded JSON value, as ``copy.deepcopy`` gives it
+    (an object held twice stays shared), through pickle: about twice as fast as copying the
+    lists and dicts in Python and five times as fast as ``copy.deepcopy``."""
+    return pickle.loads(pickle.dumps(x, protocol=pickle.HIGHEST_PROTOCOL))
 
 
 def stats_items(s: DecodeStats) -> tuple[int, list[tuple[str, int]], list[tuple[str, int]]]:
