@@ -82,3 +82,32 @@ def _no_terminal_width(monkeypatch: pytest.MonkeyPatch) -> None:
     """Tables off a terminal follow ``COLUMNS`` when it is set; a shell's COLUMNS must not
     narrow the tables tests read (tests of the narrow layout set it themselves)."""
     monkeypatch.delenv("COLUMNS", raising=False)
+
+
+# --------------------------------------------------------------------------------------------
+# the order in which two worker processes take the files (docs/testing.md, "Scheduling")
+# --------------------------------------------------------------------------------------------
+def pytest_configure(config: pytest.Config) -> None:
+    """On pytest-xdist's controller: hand out the files in the collection's order (below)."""
+    if not hasattr(config, "workerinput") and hasattr(config.option, "loadscopereorder"):
+        # xdist's own order (most tests first) puts the few-but-long files last, where one
+        # worker may run one alone while the other is idle
+        config.option.loadscopereorder = False
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """On an xdist worker: the files with ``slow`` tests first (most of them first), then the
+    others by number of tests; within a file the order is pytest's. Every worker collects the
+    same files, so all compute the same order; a run in one process keeps the file order."""
+    if not hasattr(config, "workerinput"):
+        return
+    files: dict[str, list[pytest.Item]] = {}
+    for item in items:
+        files.setdefault(item.nodeid.split("::", 1)[0], []).append(item)
+
+    def weight(name: str) -> tuple[int, int]:
+        group = files[name]
+        return -sum(1 for i in group if i.get_closest_marker("slow") is not None), -len(group)
+
+    items[:] = [item for name in sorted(files, key=weight) for item in files[name]]
