@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from dataclasses import fields, replace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -255,13 +257,25 @@ def test_flight_speed_altitude_and_continuity() -> None:
 @pytest.mark.parametrize(("speed", "radius"), [(90.0, 120.0), (50.0, 120.0), (150.0, 300.0)])
 def test_uav_stays_inside_disc(speed: float, radius: float) -> None:
     sim = Simulation(SimConfig(n_windows=30_000, speed_kmh=speed, radius_m=radius, seed=7))
-    r_max = 0.0
-    for occ in sim.occasions():
-        r_max = max(r_max, float(np.hypot(occ.pos_m[:, 0], occ.pos_m[:, 1]).max()))
+    # one pass over the 150 000 occasions: the summary's own pass, watched block by block (a
+    # second pass would draw the same blocks again; the draws' determinism is tested above)
+    r_max, n_occ = 0.0, 0
+    passes = sim.occasions
+
+    def watched() -> Iterator[Any]:
+        nonlocal r_max, n_occ
+        for occ in passes():
+            r_max = max(r_max, float(np.hypot(occ.pos_m[:, 0], occ.pos_m[:, 1]).max()))
+            n_occ += len(occ)
+            yield occ
+
+    sim.occasions = watched  # type: ignore[method-assign]
+    summary = sim.summary()
+    assert n_occ == sim.config.n_occasions  # every occasion was seen
     assert r_max <= radius
     # and it does explore the disc, not a small core
     assert r_max > 0.8 * radius
-    assert sim.summary()["max_radius_m"] == pytest.approx(r_max)
+    assert summary["max_radius_m"] == pytest.approx(r_max)
 
 
 def test_hover() -> None:
