@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import fields, replace
 from typing import Any
 
@@ -253,25 +253,40 @@ def test_flight_speed_altitude_and_continuity() -> None:
     assert s["turning_fraction"] == pytest.approx(turning.mean(), abs=0.01)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize(("speed", "radius"), [(90.0, 120.0), (50.0, 120.0), (150.0, 300.0)])
-def test_uav_stays_inside_disc(speed: float, radius: float) -> None:
-    sim = Simulation(SimConfig(n_windows=30_000, speed_kmh=speed, radius_m=radius, seed=7))
-    # one pass over the 150 000 occasions: the summary's own pass, watched block by block (a
-    # second pass would draw the same blocks again; the draws' determinism is tested above)
-    r_max, n_occ = 0.0, 0
+def summary_watching(sim: Simulation, visit: Callable[[Any], None]) -> dict[str, Any]:
+    """``sim.summary()``, with ``visit`` called on each block of occasions of the summary's own
+    pass: one pass over a long flight instead of two (a second pass draws the same blocks again;
+    the draws' determinism is tested above). Asserts that every occasion was visited."""
     passes = sim.occasions
+    n_occ = 0
 
     def watched() -> Iterator[Any]:
-        nonlocal r_max, n_occ
+        nonlocal n_occ
         for occ in passes():
-            r_max = max(r_max, float(np.hypot(occ.pos_m[:, 0], occ.pos_m[:, 1]).max()))
+            visit(occ)
             n_occ += len(occ)
             yield occ
 
     sim.occasions = watched  # type: ignore[method-assign]
-    summary = sim.summary()
-    assert n_occ == sim.config.n_occasions  # every occasion was seen
+    try:
+        summary = sim.summary()
+    finally:
+        sim.occasions = passes  # type: ignore[method-assign]
+    assert n_occ == sim.config.n_occasions
+    return summary
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("speed", "radius"), [(90.0, 120.0), (50.0, 120.0), (150.0, 300.0)])
+def test_uav_stays_inside_disc(speed: float, radius: float) -> None:
+    sim = Simulation(SimConfig(n_windows=30_000, speed_kmh=speed, radius_m=radius, seed=7))
+    r_max = 0.0
+
+    def visit(occ: Any) -> None:
+        nonlocal r_max
+        r_max = max(r_max, float(np.hypot(occ.pos_m[:, 0], occ.pos_m[:, 1]).max()))
+
+    summary = summary_watching(sim, visit)
     assert r_max <= radius
     # and it does explore the disc, not a small core
     assert r_max > 0.8 * radius
@@ -291,7 +306,9 @@ def test_los_fraction_matches_probability() -> None:
     cfg = SimConfig(n_windows=20_000, los_corr_distance_m=0.0, altitude_m=30.0)
     sim = Simulation(cfg)
     los_sum, p_sum, var_sum, n = 0.0, 0.0, 0.0, 0
-    for occ in sim.occasions():
+
+    def visit(occ: Any) -> None:
+        nonlocal los_sum, p_sum, var_sum, n
         los_sum += occ.los.sum()
         p_sum += occ.p_los.sum()
         var_sum += (occ.p_los * (1 - occ.p_los)).sum()
@@ -299,8 +316,9 @@ def test_los_fraction_matches_probability() -> None:
         # p_los is the model's probability at the true horizontal distance
         d2 = np.hypot(*(occ.pos_m[:, None, :2] - sim.deployment.positions_m[None, :, :2]).T).T
         assert np.allclose(occ.p_los, channel.los_probability_umi_av(d2, 30.0))
+
+    s = summary_watching(sim, visit)
     assert abs(los_sum - p_sum) < 4 * math.sqrt(var_sum)
-    s = sim.summary()
     assert s["los_fraction"] == pytest.approx(los_sum / n)
     assert s["los_model"] == "tr36777-umi-av"
 
