@@ -107,4 +107,7 @@ def summary(folder: Path, top: int = 25) -> str:
 if __name__ == "__main__":
     if len(sys.argv) not in (2, 3):
         sys.exit("usage: python tools/pytest_cpu.py FOLDER [TOP]")
-    print(summary(Path(sys.argv[1]), int(sys.argv[2]) if len(sys.argv) == 3 else 25))
+    try:
+        print(summary(Path(sys.argv[1]), int(sys.argv[2]) if len(sys.argv) == 3 else 25))
+    except BrokenPipeError:  # e.g. `| head`
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
