@@ -84,15 +84,42 @@ def _no_terminal_width(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv("COLUMNS", raising=False)
 
 
+# --------------------------------------------------------------------------------------------
+# the order in which two worker processes take the files (docs/testing.md, "Scheduling")
+# --------------------------------------------------------------------------------------------
 def pytest_configure(config: pytest.Config) -> None:
-    """Give SIGINT its default action when the suite was started with it ignored.
+    """Set up the run: SIGINT's default action, and the order of the files on two workers.
 
     A shell without job control starts a background command (``pytest ... &``, a CI step run
     that way) with SIGINT ignored, and the tests' children inherit that: the tests that send
     Ctrl-C to a ``tdoa`` process would see it ignored (which is right for ``tdoa``: it keeps
-    an ignored SIGINT ignored) and fail for a reason outside the code under test.
+    an ignored SIGINT ignored) and fail for a reason outside the code under test. So SIGINT
+    gets its default action back. On pytest-xdist's controller the files are handed out in the
+    collection's order (below).
     """
     import signal
 
     if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
         signal.signal(signal.SIGINT, signal.default_int_handler)
+    if not hasattr(config, "workerinput") and hasattr(config.option, "loadscopereorder"):
+        # xdist's own order (most tests first) puts the few-but-long files last, where one
+        # worker may run one alone while the other is idle
+        config.option.loadscopereorder = False
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """On an xdist worker: the files with ``slow`` tests first (most of them first), then the
+    others by number of tests; within a file the order is pytest's. Every worker collects the
+    same files, so all compute the same order; a run in one process keeps the file order."""
+    if not hasattr(config, "workerinput"):
+        return
+    files: dict[str, list[pytest.Item]] = {}
+    for item in items:
+        files.setdefault(item.nodeid.split("::", 1)[0], []).append(item)
+
+    def weight(name: str) -> tuple[int, int]:
+        group = files[name]
+        return -sum(1 for i in group if i.get_closest_marker("slow") is not None), -len(group)
+
+    items[:] = [item for name in sorted(files, key=weight) for item in files[name]]
