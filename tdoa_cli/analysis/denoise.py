@@ -13,6 +13,7 @@ import heapq
 import math
 import operator
 import os
+import stat
 from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -22,7 +23,7 @@ import numpy as np
 
 from tdoa_cli import __version__
 from tdoa_cli.analysis.cluster import map_files
-from tdoa_cli.errors import ConfigError, TdoaError
+from tdoa_cli.errors import ConfigError, OutputError, TdoaError
 from tdoa_cli.estimation.filters import parse_step
 from tdoa_cli.estimation.pipeline import (
     BASELINE,
@@ -258,14 +259,81 @@ DEFAULT_FILTER = "ages"
 
 
 def output_target(source: str, output: str | None) -> str:
-    """Where a run writes: ``output``, or ``source`` itself (in place) when no output is given."""
+    """Where a run writes: ``output``, or ``source`` itself (in place) when no output is given.
+
+    Raises
+    ------
+    OutputError
+        ``output`` names ``source`` itself (the same file, whatever the spelling): only a run
+        without an output rewrites its input.
+    """
     if output is None:
         if source == "-":
             raise ConfigError(
                 "reading stdin needs -o FILE or -o - (there is no file to annotate in place)"
             )
         return source
+    _refuse_output_is_input(source, output)
     return output
+
+
+def _refuse_output_is_input(source: str, target: str) -> None:
+    """Refuse ``-o`` naming the input file (same device and inode, :func:`os.path.samefile`)."""
+    if source == "-" or target == "-":
+        return
+    try:
+        same = os.path.samefile(source, target)
+    except (OSError, ValueError):  # one of them does not exist (the reader says so)
+        return
+    if same:
+        raise OutputError(
+            f"{target}: is this command's input; drop -o to annotate {source} in place, or "
+            "write the output to another file"
+        )
+
+
+def check_in_place(source: str, *, force: bool = False) -> None:
+    """Refuse an in-place rewrite of ``source`` that would do harm, before any work.
+
+    Refused: a symbolic link (its target would be replaced by a regular file, or the link by
+    one) and anything that is not a regular file (a FIFO, a device, ``/dev/stdin``); unless
+    ``force``, a file without any write permission bit (read-only) and a file with more than
+    one hard link (the new file would leave the other names with the old content). A missing
+    file or a folder is left to the reader's own error. docs/reliability.md (hostile
+    conditions, item 15) gives the reasons.
+
+    Raises
+    ------
+    OutputError
+        One line naming the file and what to do instead.
+    """
+    try:
+        st = os.lstat(source)
+    except OSError:
+        return
+    if stat.S_ISLNK(st.st_mode):
+        raise OutputError(
+            f"{source}: is a symbolic link; it is not rewritten in place: give -o FILE, or the "
+            "path of the file it points to"
+        )
+    if stat.S_ISDIR(st.st_mode):
+        return
+    if not stat.S_ISREG(st.st_mode):
+        raise OutputError(
+            f"{source}: is not a regular file (a pipe or device); it cannot be rewritten in "
+            "place: give -o FILE"
+        )
+    if force:
+        return
+    if st.st_mode & 0o222 == 0:
+        raise OutputError(
+            f"{source}: is read-only; make it writable (chmod u+w), pass --force, or give -o FILE"
+        )
+    if st.st_nlink > 1:
+        raise OutputError(
+            f"{source}: has {st.st_nlink} hard links; rewriting it in place would detach it "
+            "from its other names (they keep the old content): pass --force, or give -o FILE"
+        )
 
 
 def many_targets(sources: Sequence[str], output: str | None) -> list[str]:
@@ -297,6 +365,8 @@ def many_targets(sources: Sequence[str], output: str | None) -> list[str]:
     dup = next((n for n in names if names.count(n) > 1), None)
     if dup is not None:
         raise ConfigError(f"two logs named {dup} would be written to {output}; rename one")
+    for s, t in zip(sources, targets, strict=True):
+        _refuse_output_is_input(s, t)
     return targets
 
 
@@ -596,9 +666,12 @@ def denoise(
     """Annotate ``source`` (path or ``-``) into ``target`` (path, ``-``, or ``source`` itself).
 
     ``target == source`` is the in-place mode: the complete annotated file replaces the input only
-    when it is finished. Raises TdoaError subclasses; the output is committed only on success.
+    when it is finished (:func:`check_in_place` first; ``force`` also allows a read-only or
+    hard-linked input). Raises TdoaError subclasses; the output is committed only on success.
     """
     in_place = target == source and source != "-"
+    if in_place:
+        check_in_place(source, force=force)
     result = DenoiseResult(
         input_name=source, output=target, requested_source=opts.pipeline.source_in_force
     )

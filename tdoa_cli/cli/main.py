@@ -24,7 +24,7 @@ import click
 from tdoa_cli import __version__
 from tdoa_cli.cli.commands import COMMANDS
 from tdoa_cli.cli.tools import STATE
-from tdoa_cli.errors import DataLossError, OutputError, TdoaError
+from tdoa_cli.errors import DataLossError, LogFormatError, OutputError, TdoaError
 from tdoa_cli.io.safetext import printable
 from tdoa_cli.io.textout import GuardedWriter, remove_temporaries
 
@@ -124,14 +124,60 @@ class _ClosedStdout:
         raise self._closed()
 
 
+#: the one line of a command that reads ``-`` from a stdin it was started without (``<&-``)
+STDIN_CLOSED = "stdin is closed: give a file or pipe data into tdoa"
+
+
+class _ClosedStdin:
+    """Stands in for a stdin the command was started without (``<&-``), or whose fd is invalid.
+
+    Reading it is a one-line input error (exit code 1); a command that does not read stdin works.
+    """
+
+    def _closed(self) -> LogFormatError:
+        return LogFormatError(STDIN_CLOSED)
+
+    def isatty(self) -> bool:
+        return False
+
+    def read(self, *_args: object) -> str:
+        raise self._closed()
+
+    def readline(self, *_args: object) -> str:
+        raise self._closed()
+
+    def fileno(self) -> int:
+        raise self._closed()
+
+    @property
+    def buffer(self) -> Any:
+        raise self._closed()
+
+
+def stdin_is_closed() -> bool:
+    """Return True when there is no stdin to read: ``sys.stdin`` is None or its fd is invalid."""
+    if sys.stdin is None:
+        return True
+    try:
+        os.fstat(sys.stdin.fileno())
+    except OSError:
+        return True
+    except (AttributeError, ValueError):  # not a real file (a test's replacement): readable
+        return False
+    return False
+
+
 @contextlib.contextmanager
 def _guarded_stdout() -> Any:
     """Guard stdout: its write errors become one line naming ``<stdout>``.
 
     Write errors are e.g. ``> /dev/full`` (disk full) or ``ulimit -f``; a closed stdout is
-    :class:`_ClosedStdout`.
+    :class:`_ClosedStdout`. A closed stdin becomes :class:`_ClosedStdin` meanwhile.
     """
     real = sys.stdout
+    real_in = sys.stdin
+    if isinstance(real_in, _ClosedStdin) or stdin_is_closed():
+        sys.stdin = cast(TextIO, _ClosedStdin())
     sys.stdout = (
         cast(TextIO, _ClosedStdout())
         if real is None
@@ -141,6 +187,7 @@ def _guarded_stdout() -> Any:
         yield
     finally:
         sys.stdout = real
+        sys.stdin = real_in
 
 
 def _quiet_exit_on_broken_pipe() -> None:

@@ -855,6 +855,25 @@ class InputLog:
 _OPEN_INPUTS: list[InputLog] = []
 
 
+def _inherit_owner_and_mode(tmp: str, old: os.stat_result) -> None:
+    """Give an in-place rewrite's new file the replaced file's owner, group and permissions.
+
+    Owner and group are kept when the process may set them (root; or the group alone, for an
+    owner in that group), else the new file is the running user's, as GNU ``sed -i`` does.
+    The setuid, setgid and sticky bits are never kept (docs/reliability.md, hostile
+    conditions item 15).
+    """
+    try:
+        os.chown(tmp, old.st_uid, old.st_gid)
+    except PermissionError:
+        with contextlib.suppress(OSError):
+            os.chown(tmp, -1, old.st_gid)
+    except OSError:
+        pass
+    with contextlib.suppress(OSError):
+        os.chmod(tmp, stat.S_IMODE(old.st_mode) & 0o777)
+
+
 def _open_input_at(path: str) -> InputLog | None:
     for log in reversed(_OPEN_INPUTS):
         if log.path == path:
@@ -931,7 +950,9 @@ class OutputLog:
         # Until __init__ returns no ``with`` block owns the temporary file: anything raised here
         # (a signal that stops the command included) removes it before going on.
         try:
-            if not (self._to_stdout or self._special):
+            if self._expect is not None:
+                _inherit_owner_and_mode(tmp, self._expect)
+            elif not (self._to_stdout or self._special):
                 set_new_file_mode(tmp, self.target)
             # write errors during the pass (disk full, ulimit -f) name the output
             self._file: IO[bytes] = cast(

@@ -43,7 +43,11 @@ if TYPE_CHECKING:
     help="Write here instead of annotating FILE in place (- for stdout); with several FILEs, "
     "an existing folder that gets each under its own file name.",
 )
-@click.option("--force", is_flag=True, help="Overwrite an existing -o file.")
+@click.option(
+    "--force",
+    is_flag=True,
+    help="Overwrite an existing -o file; without -o, also rewrite a read-only or hard-linked FILE in place.",
+)
 @click.option(
     "--filter",
     "-f",
@@ -251,7 +255,9 @@ def denoise(
             "leave out --scheduler/--workers"
         )
     for src, target in zip(files, targets, strict=True):
-        if target != src:  # in place needs no --force
+        if target == src:  # in place: --force allows a read-only or hard-linked file
+            dn.check_in_place(src, force=force)
+        else:
             check_output(target, force=force)
     solver_opts = {
         key: val
