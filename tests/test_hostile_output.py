@@ -527,7 +527,7 @@ def test_dev_stdin_pipe_and_process_substitution(est_log: Path) -> None:
 def test_in_place_denoise_of_a_pipe_is_refused(est_log: Path) -> None:
     p = tdoa("denoise", "/dev/stdin", "-f", "es", "--name", "z", input=est_log.read_bytes())
     assert p.returncode == 1
-    assert "cannot be rewritten in place" in one_error_line(p.stderr.decode(), "/dev/stdin")
+    assert "is a symbolic link" in one_error_line(p.stderr.decode(), "/dev/stdin")
 
 
 def test_output_to_process_substitution(est_log: Path, tmp_path: Path) -> None:
