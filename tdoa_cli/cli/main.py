@@ -143,9 +143,6 @@ class _ClosedStdin:
     def read(self, *_args: object) -> str:
         raise self._closed()
 
-    def readline(self, *_args: object) -> str:
-        raise self._closed()
-
     def fileno(self) -> int:
         raise self._closed()
 

@@ -859,7 +859,7 @@ def _inherit_owner_and_mode(tmp: str, old: os.stat_result) -> None:
     """Give an in-place rewrite's new file the replaced file's owner, group and permissions.
 
     Owner and group are kept when the process may set them (root; or the group alone, for an
-    owner in that group), else the new file is the running user's, as GNU ``sed -i`` does.
+    owner in that group), else the new file is the running user's (as gawk's ``inplace``).
     The setuid, setgid and sticky bits are never kept (docs/reliability.md, hostile
     conditions item 15).
     """
