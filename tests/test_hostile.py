@@ -335,7 +335,7 @@ def test_message_padded_with_whitespace_is_refused(tmp_path: Path, compression: 
 
 
 # --------------------------------------------------------------------------------------------
-# 7. hostile numbers in imported tables
+# 6. hostile numbers in imported tables
 # --------------------------------------------------------------------------------------------
 @pytest.fixture
 def tables(log: Path, tmp_path: Path) -> Path:
