@@ -379,3 +379,62 @@ def test_hostile_numbers_are_one_line_errors(
     err = r.stderr.strip()
     assert err.count("\n") == 0 and f"{meas}:" in err and column in err and want in err, err
     assert not out.exists()
+
+
+#: a digit group separator: Python's int(), float() and Decimal() read ``1_000`` as 1000
+UNDERSCORE_CELLS = ("1_000", "1__0", "_1", "1_", "1e1_0", "1.5_0")
+MEASUREMENT_COLUMNS = (
+    "t_ns", "dl_prs_id", "toa_s", "ref_dl_prs_id", "tq_value", "tq_resolution_m", "rsrp_dbm",
+    "snr_db", "sfn", "slot",
+)  # fmt: skip
+DEPLOYMENT_COLUMNS = (
+    "dl_prs_id", "lat_deg", "lon_deg", "h_m", "num_prb", "scs_hz", "periodicity_s",
+    "carrier_frequency_hz", "rtd_offset_s", "rtd_quality_s", "pci", "tx_power_dbm",
+    "noise_floor_dbm",
+)  # fmt: skip
+
+
+@pytest.mark.parametrize("value", UNDERSCORE_CELLS)
+@pytest.mark.parametrize(
+    ("table", "column"),
+    [("measurements.csv", c) for c in MEASUREMENT_COLUMNS]
+    + [("deployment.csv", c) for c in DEPLOYMENT_COLUMNS],
+)
+def test_underscores_are_not_numbers(
+    tables: Path, tmp_path: Path, table: str, column: str, value: str
+) -> None:
+    """Only ASCII digits are numbers: ``1_000`` was imported as 1000 (D8)."""
+    path = tables / table
+    header = path.read_text().splitlines()[0].split(",")
+    assert column in header, header  # the test follows the exported tables' columns
+    _set_cell(path, column, value)
+    out = tmp_path / "imported.mcap"
+    meas, dep = tables / "measurements.csv", tables / "deployment.csv"
+    r = cli("import", str(meas), "-d", str(dep), "-o", str(out))
+    assert r.exit_code == 1, (r.exit_code, r.stderr)
+    err = r.stderr.strip()
+    assert err.count("\n") == 0 and f"{path}:2: column '{column}'" in err, err
+    assert f"cannot read {value!r} as a" in err, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("column", "value", "shown"),
+    [
+        ("dl_prs_id", "1e400", "'1e400'"),  # was the 401-digit integer
+        ("sfn", "-1e400", "'-1e400'"),
+        ("tq_value", "1" + "0" * 400, "'" + "1" + "0" * 35 + "..."),
+        ("slot", "80", "'80'"),
+    ],
+)
+def test_integer_range_errors_show_the_cell_as_written(
+    tables: Path, tmp_path: Path, column: str, value: str, shown: str
+) -> None:
+    meas = tables / "measurements.csv"
+    _set_cell(meas, column, value)
+    out = tmp_path / "imported.mcap"
+    r = cli("import", str(meas), "-d", str(tables / "deployment.csv"), "-o", str(out))
+    assert r.exit_code == 1, (r.exit_code, r.stderr)
+    err = r.stderr.strip()
+    assert err.count("\n") == 0 and f"column '{column}': must be in " in err, err
+    assert err.endswith(f", got {shown}") and len(err) < len(str(meas)) + 120, err

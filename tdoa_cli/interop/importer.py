@@ -660,7 +660,8 @@ def _to_decimal(v: Any) -> Decimal | None:
     ------
     ValueError
         The cell is not a number (ASCII digits only: Unicode digits such as ``١٢٣`` are not
-        numbers).
+        numbers; nor is a digit group separator, ``1_000``, which Python's ``int``, ``float``
+        and ``Decimal`` would accept).
     _OutOfRange
         Its exponent exceeds :data:`_MAX_EXPONENT`.
     """
@@ -678,7 +679,7 @@ def _to_decimal(v: Any) -> Decimal | None:
         s = str(v).strip()
         if s.lower() in _MISSING_TEXT:
             return None
-        if not s.isascii():
+        if not s.isascii() or "_" in s:
             raise ValueError(f"{s!r}")
         try:
             d = Decimal(s)
@@ -764,7 +765,7 @@ def _ints(t: _Table, canon: str, *, lo: int, hi: int, required_values: bool = Fa
             raise t.error(i, canon, f"must be an integer, got {_shown(v)}")
         x = int(d)
         if not lo <= x <= hi:
-            raise t.error(i, canon, f"must be in {lo}..{hi}, got {x}")
+            raise t.error(i, canon, f"must be in {lo}..{hi}, got {_shown(v)}")
         out[i] = x
     return out
 
