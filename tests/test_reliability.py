@@ -182,6 +182,23 @@ def test_campaign_hostile_checks_catch_failures(logs: dict[str, Path], tmp_path:
         assert data.startswith(b"\x89MCAP0\r\n") and len(data) < len(base) + 50_000, recipe
 
 
+def test_campaign_values_refuse_cells_that_are_not_numbers(
+    logs: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The ``values`` family puts ``1_000``-style cells into every column of the measurement
+    table; each import must be refused (before the fix they were imported as 1000)."""
+    monkeypatch.setattr(dc, "HOSTILE_CELLS", ())
+    monkeypatch.setattr(dc, "HOSTILE_FIELDS", ())
+    dc.init_worker({}, {}, 60.0, str(tmp_path))
+    outs = dc.run_values(logs, tmp_path, seed=0, quick=False)
+    columns = {o.case.split("=", 1)[0] for o in outs}
+    assert {"table:t_ns", "table:toa_s", "table:sfn", "table:slot", "table:rsrp_dbm"} <= columns
+    assert len(outs) == len(columns) * len(dc.NOT_NUMBER_CELLS)
+    accepted = [(o.case, o.detail) for o in outs if o.kind != "clean-error"]
+    assert accepted == []
+    assert all("cannot read" in o.detail for o in outs), [o.detail for o in outs][:3]
+
+
 def test_data_section_crc_catches_metadata_damage(logs: dict[str, Path], tmp_path: Path) -> None:
     """Our writer sets the data-section CRC: a flip in a metadata record (outside any chunk) is
     an error, not a silently changed provenance."""

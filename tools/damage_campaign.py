@@ -17,10 +17,12 @@ Hostile families beyond byte damage, each generating its inputs in code (issue 1
   message padded with whitespace past the 64 MiB message limit (plain, and 256 MiB in zstd):
   every command must give a clean error (exit 0 is ``undetected-damage``, the alarm ``hang``);
 - ``values``: hostile cells (huge exponents, overflow, Unicode digits, control characters,
-  formula prefixes) in a ``tdoa import`` measurement table, and formula / control text as a
-  log's chain id, chain label and scenario: a clean error, or ``export --format csv`` and
-  ``report --format csv|tsv`` with no cell starting ``= + - @``, tab or CR unless it is a plain
-  number and no raw control character (else ``formula-cell``);
+  formula prefixes) in a ``tdoa import`` measurement table, cells with a digit group separator
+  (``1_000``, ``1__0``) in every column of it (must be refused: an import that accepts one is
+  ``undetected-damage``), and formula / control text as a log's chain id, chain label and
+  scenario: a clean error, or ``export --format csv`` and ``report --format csv|tsv`` with no
+  cell starting ``= + - @``, tab or CR unless it is a plain number and no raw control
+  character (else ``formula-cell``);
 - ``concurrency``: two in-place ``tdoa denoise`` processes on one file at once (both chains in
   the file, or one refuses with one line and its result kept), two ``-o same`` runs at once
   without ``--force`` (exactly one wins, else ``clobbered``); a chain lost is ``lost-chain``;
@@ -802,6 +804,10 @@ HOSTILE_CELLS: tuple[tuple[str, str], ...] = tuple(
         "\x1b[31m1",
     )
 )
+#: cells that are not numbers (a digit group separator: Python's int(), float() and Decimal()
+#: read ``1_000`` as 1000), written into every column of the measurement table: each must be
+#: refused; an import that accepts one is ``undetected-damage``
+NOT_NUMBER_CELLS: tuple[str, ...] = ("1_000", "1__0", "_1", "1_", "1e1_0", "-1.5_0")
 #: text put into a log's chain id, chain label and scenario name
 HOSTILE_TEXTS: tuple[str, ...] = (
     '=HYPERLINK("http://x")',
@@ -945,7 +951,7 @@ def run_values(logs: dict[str, Path], work: Path, *, seed: int, quick: bool) -> 
         raise RuntimeError(f"exporting the campaign's tables failed: {got}")
     header, *rows = (tables / "measurements.csv").read_text().splitlines()
     columns = header.split(",")
-    cells = list(HOSTILE_CELLS)
+    cells = list(HOSTILE_CELLS) + [(c, v) for c in columns for v in NOT_NUMBER_CELLS]
     if quick:
         cells = rng.sample(cells, 3)
     for column, value in cells:
@@ -968,7 +974,9 @@ def run_values(logs: dict[str, Path], work: Path, *, seed: int, quick: bool) -> 
             o.kind, o.detail = "hang", f"no answer within {_W.timeout_s} s"
         elif r[0] in (0, 3):
             bad = _success_checks(r[0], r[2], src, data, out)
-            if bad:
+            if value in NOT_NUMBER_CELLS:
+                o.kind, o.detail = "undetected-damage", "a cell that is not a number was imported"
+            elif bad:
                 o.kind, o.detail = bad, r[2][:200]
             elif not out.exists():
                 o.kind, o.detail = "invalid-output", "exit 0 without an output file"
