@@ -283,6 +283,50 @@ def test_hostile_estimates_are_one_line_errors(
     assert not out.exists()
 
 
+@pytest.mark.parametrize(
+    ("edit", "want"),
+    [
+        (_big_time, "time 1e+39 ns is out of range (ns since 1970-01-01: -2^63..2^63-1"),
+        (_inf_time, "time inf ns is out of range (ns since 1970-01-01: -2^63..2^63-1"),
+        (_big_window, "window_id 1e+30 is out of range (a window's number: -2^63..2^63-1)"),
+    ],
+)
+def test_out_of_range_estimates_are_the_same_error_in_report_export_and_plot(
+    est_log: Path, tmp_path: Path, edit: Callable[..., Any], want: str
+) -> None:
+    """report never prints an estimate's time, but it refuses the record export and plot
+    refuse (it exited 0 with no note for an infinite or 1e30 s time), with the same line."""
+    bad = rewrite(est_log, tmp_path / "bad.mcap", estimate=edit)
+    lines = []
+    for args in (
+        ("report", str(bad), "--bootstrap", "20"),
+        ("report", str(bad), "--format", "csv", "--bootstrap", "20"),
+        ("export", str(bad), "-o", str(tmp_path / "o.csv")),
+        ("plot", str(bad), "-o", str(tmp_path / "o.png")),
+    ):
+        r = cli(*args)
+        assert r.exit_code == 1, (args, r.exit_code, r.stderr)
+        lines.append(one_error_line(r.stderr, str(bad)))
+        assert r.stdout == "", args
+    assert len(set(lines)) == 1, lines
+    assert ": channel /tdoa/estimate/" in lines[0] and ", message " in lines[0], lines[0]
+    assert want in lines[0], lines[0]
+    assert not list(tmp_path.glob("o.*"))
+
+
+def test_range_error_of_an_integer_beyond_float() -> None:
+    """A JSON integer of hundreds of digits cannot be formatted as a float: still one line."""
+    from tdoa_cli.io.schema import range_error
+
+    assert range_error("time", 10**400) == (
+        "time 1e+400 ns is out of range (ns since 1970-01-01: -2^63..2^63-1, "
+        "the years 1677 to 2262)"
+    )
+    assert range_error("window_id", -(10**350)).startswith("window_id -1e+350 is out")  # type: ignore[union-attr]
+    assert range_error("time", (1 << 63) - 1) is None and range_error("time", -(1 << 63)) is None
+    assert range_error("time", 1 << 63) is not None and range_error("window_id", float("-inf"))
+
+
 def test_deeply_nested_provenance_is_left_out_of_report(est_log: Path, tmp_path: Path) -> None:
     bad = rewrite(est_log, tmp_path / "deep.mcap", metadata=lambda n, d: {**d, "options": DEEP})
     r = cli("report", str(bad), "--format", "json", "--bootstrap", "20")

@@ -31,11 +31,16 @@ from tdoa_cli.analysis.metrics import (
     normalised_error,
     summary_stats,
 )
-from tdoa_cli.errors import ConfigError, TdoaError
+from tdoa_cli.errors import ConfigError, LogFormatError, TdoaError
 from tdoa_cli.estimation.pipeline import BASELINE_ID
 from tdoa_cli.io.jsonenc import decode_message, relaxed_gc
 from tdoa_cli.io.logio import open_input
-from tdoa_cli.io.schema import POSITION_ESTIMATE, TOPIC_ESTIMATE_PREFIX
+from tdoa_cli.io.schema import (
+    POSITION_ESTIMATE,
+    TOPIC_ESTIMATE_PREFIX,
+    estimate_time_ns,
+    range_error,
+)
 from tdoa_cli.io.stream import LogSummary, ProgressFn, file_progress, read_segments
 from tdoa_cli.model.batch import (
     SOLVED_STATUSES,
@@ -415,6 +420,23 @@ def _alt_speed(meta: dict[str, str]) -> str:
         return ""
 
 
+def _check_range(name: str, msg: Message, ch: Channel, wid: int, d: Any) -> None:
+    """Refuse an estimate whose ``window_id`` or time a signed 64-bit integer cannot hold.
+
+    The report never prints an estimate's time (its rows are per window id), but such a record
+    is refused by ``export`` and ``plot``; the same file gives the same error here (a time that
+    is missing or not a number stays the other commands' concern: they skip the record).
+    """
+    try:
+        t: float = estimate_time_ns(d)
+    except (KeyError, TypeError, ValueError):
+        t = 0
+    for what, v in (("window_id", wid), ("time", t)):
+        err = range_error(what, v)
+        if err:
+            raise LogFormatError(f"{name}: channel {ch.topic}, message {msg.sequence}: {err}")
+
+
 def read_report_data(
     path: str, *, variance_source: str = "snr", progress: ProgressFn | None = None
 ) -> FileReport:
@@ -442,7 +464,11 @@ def read_report_data(
             status = d["status"]
             if not (isinstance(cid, str) and isinstance(status, str)):
                 raise TypeError
-            if isinstance(wid, bool) or not isinstance(wid, int) or not 0 <= wid < 2**63:
+            if isinstance(wid, bool) or not isinstance(wid, int):
+                raise TypeError
+            # beyond int64: refused like export and plot (one line naming the record)
+            _check_range(rep.name, msg, ch, wid, d)
+            if wid < 0:
                 raise TypeError
         except (ValueError, KeyError, TypeError, OverflowError, RecursionError):
             bad_estimates[ch.topic] += 1

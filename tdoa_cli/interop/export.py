@@ -36,7 +36,14 @@ from tdoa_cli.interop.tables import (
     truth_header,
 )
 from tdoa_cli.io.logio import display_name, open_input
-from tdoa_cli.io.schema import GROUND_TRUTH, POSITION_ESTIMATE, TOPIC_ESTIMATE_PREFIX, TOPIC_TRUTH
+from tdoa_cli.io.schema import (
+    GROUND_TRUTH,
+    POSITION_ESTIMATE,
+    TOPIC_ESTIMATE_PREFIX,
+    TOPIC_TRUTH,
+    estimate_time_ns,
+    range_error,
+)
 from tdoa_cli.io.stream import LogSummary, ProgressFn, read_segments
 from tdoa_cli.model.batch import Deployment, Origin, WindowBatch
 from tdoa_cli.model.geodesy import enu_to_geodetic
@@ -177,9 +184,6 @@ def _num(v: Any) -> float:
     return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else math.nan
 
 
-_INT64_MIN, _INT64_MAX = -(1 << 63), (1 << 63) - 1
-
-
 class _Collector:
     def __init__(self, name: str) -> None:
         self.name = name
@@ -194,7 +198,7 @@ class _Collector:
                 d = json.loads(msg.data)
                 cid = str(d["chain_id"])
                 wid = int(d["window_id"])
-                t = int(d["timestamp"]["sec"]) * 1_000_000_000 + int(d["timestamp"]["nsec"])
+                t = estimate_time_ns(d)
             except (ValueError, KeyError, TypeError):
                 return
             self._check_range(msg, ch, wid, t)
@@ -217,13 +221,13 @@ class _Collector:
             if len(p) == 3:
                 self.truth[wid] = (t, p)
 
-    def _check_range(self, msg: Message, ch: Channel, wid: int, t_ns: int) -> None:
-        """Window ids and times are signed 64-bit integers (the MCAP log time is one)."""
+    def _check_range(self, msg: Message, ch: Channel, wid: int, t_ns: float) -> None:
+        """Window ids and times are signed 64-bit integers (:func:`range_error`)."""
         for what, v in (("window_id", wid), ("time", t_ns)):
-            if not _INT64_MIN <= v <= _INT64_MAX:
+            err = range_error(what, v)
+            if err:
                 raise LogFormatError(
-                    f"{self.name}: channel {ch.topic}, message {msg.sequence}: {what} {v:.3g} "
-                    "is out of range (a signed 64-bit integer; times in ns)"
+                    f"{self.name}: channel {ch.topic}, message {msg.sequence}: {err}"
                 )
 
 

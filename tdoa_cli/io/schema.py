@@ -9,6 +9,7 @@ Topics of a ``tdoa`` log are named here too.
 from __future__ import annotations
 
 import json
+import math
 from functools import cache
 from importlib import resources
 from pathlib import Path
@@ -26,6 +27,49 @@ TDOA_SCHEMAS: tuple[str, ...] = (
     POSITION_ESTIMATE,
     POSITION_ERROR,
 )
+
+#: window ids and times in ns are signed 64-bit integers for every reader (numpy int64 columns)
+_INT64_MIN, _INT64_MAX = -(1 << 63), (1 << 63) - 1
+
+
+def estimate_time_ns(d: Any) -> int | float:
+    """Return a PositionEstimate's time in ns, ``timestamp.sec * 1e9 + timestamp.nsec``.
+
+    Each part is truncated to an integer, as the readers have always taken it; an infinite
+    part is returned as that infinity, for :func:`range_error` to name.
+
+    Raises
+    ------
+    KeyError, TypeError, ValueError
+        The record has no readable time (missing, not a number, NaN).
+    """
+    parts = []
+    for key in ("sec", "nsec"):
+        v = d["timestamp"][key]
+        if isinstance(v, float) and math.isinf(v):
+            return v
+        parts.append(int(v))
+    return parts[0] * 1_000_000_000 + parts[1]
+
+
+def range_error(what: str, v: float) -> str | None:
+    """Return the end of the error line for a value a signed 64-bit integer cannot hold.
+
+    ``what`` is ``window_id`` or ``time`` (ns); None when the value fits.
+    """
+    if _INT64_MIN <= v <= _INT64_MAX:
+        return None
+    if isinstance(v, int) and abs(v) >= 10**300:  # beyond float: not formattable with .3g
+        shown = f"{'-' if v < 0 else ''}1e+{len(str(abs(v))) - 1}"
+    else:
+        shown = f"{v:.3g}"
+    if what == "window_id":
+        return f"window_id {shown} is out of range (a window's number: -2^63..2^63-1)"
+    return (
+        f"time {shown} ns is out of range (ns since 1970-01-01: -2^63..2^63-1, "
+        "the years 1677 to 2262)"
+    )
+
 
 TOPIC_DEPLOYMENT = "/tdoa/deployment"
 TOPIC_MEASUREMENTS = "/tdoa/measurements"
