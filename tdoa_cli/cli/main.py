@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import io
 import os
 import signal
 import sys
@@ -157,10 +158,14 @@ def stdin_is_closed() -> bool:
         return True
     try:
         os.fstat(sys.stdin.fileno())
+    except (AttributeError, io.UnsupportedOperation):
+        # not a real file (a test's or an embedding program's replacement): readable
+        # (UnsupportedOperation is an OSError too, so it is told apart first)
+        return False
     except OSError:
         return True
-    except (AttributeError, ValueError):  # not a real file (a test's replacement): readable
-        return False
+    except ValueError:  # a file object already closed by the program: nothing to read
+        return True
     return False
 
 
