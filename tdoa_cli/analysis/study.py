@@ -1368,8 +1368,8 @@ def _aggregate(cfg: StudyConfig, methods: Sequence[Method], store: _Store) -> li
 # the figure
 
 
-def plot_study(result: StudyResult, path: str) -> None:
-    """Draw the Fig. 3 panels to ``path`` (PNG).
+def plot_study(result: StudyResult, path: str, *, force: bool = False) -> None:
+    """Draw the Fig. 3 panels to ``path`` (PNG); an existing ``path`` is replaced only with ``force``.
 
     One panel per scenario, the normalised error against K, one line per method with its interval as
     a band, the baseline at 1 and the bounds dashed. Needs matplotlib (the ``plot`` extra); raises
@@ -1426,7 +1426,7 @@ def plot_study(result: StudyResult, path: str) -> None:
     from tdoa_cli.io.textout import atomic_text, image_format
 
     try:
-        with atomic_text(path, binary=True) as fh:
+        with atomic_text(path, force=force, binary=True) as fh:
             fig.savefig(fh, format=image_format(path, "--plot"), dpi=110)
     finally:
         plt.close(fig)

@@ -69,7 +69,7 @@ def emit_rows(
     output: str | None = None,
     labels: dict[str, str] | None = None,
     header_lines: Sequence[str] = (),
-    force: bool = True,
+    force: bool = False,
     drop_order: Sequence[str] = (),
 ) -> None:
     """Render rows to stdout, or atomically to ``output``.
@@ -147,10 +147,12 @@ def check_output(output: str, *, force: bool = True, flag: str = "-o") -> None:
         return
     if os.path.isdir(output):
         raise ConfigError(f"{flag} {output}: is a folder; give a file name")
-    from tdoa_cli.io.textout import is_stream_link
+    from tdoa_cli.io.textout import is_stream_link, note_output_absent
 
     if not force and os.path.exists(output) and not is_stream_link(output):
         raise OutputError(f"{output}: already exists; use --force to overwrite it")
+    if not force:  # a file that appears there later was created during the run: keep the result
+        note_output_absent(output)
 
 
 def stdin_is_terminal() -> bool:

@@ -11,9 +11,11 @@ for). Positions are ENU metres about the deployment's origin; geodetic coordinat
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
+import os
 import re
 import tempfile
 from collections.abc import Iterator, Sequence
@@ -704,23 +706,29 @@ def _batches(
                 yield b, seg.deployment
 
 
-def _table_targets(folder: str, force: bool) -> list[str]:
-    """Return the three files of :data:`TABLE_FILES` in ``folder`` (made if missing)."""
+def _table_targets(folder: str, force: bool) -> tuple[list[str], bool]:
+    """Return the three files of :data:`TABLE_FILES` in ``folder`` and whether it was created.
+
+    Each is checked as every output is (:func:`~tdoa_cli.io.textout.check_target`: existing
+    ones need ``force``; links, folders, devices refused); the folder is made if missing.
+    """
+    from tdoa_cli.io.textout import check_target, make_output_folder
+
     out_dir = Path(folder)
     if out_dir.exists() and not out_dir.is_dir():
         raise OutputError(f"{folder}: is a file; --format tables writes a folder of tables")
     if not out_dir.parent.is_dir():
         raise OutputError(f"{folder}: folder {str(out_dir.parent)!r} does not exist")
+    targets = [str(out_dir / f) for f in TABLE_FILES]
+    if out_dir.is_dir():
+        for tgt in targets:
+            if check_target(tgt, force=force):
+                raise OutputError(f"{tgt}: is not a regular file; --format tables writes files")
     try:
-        out_dir.mkdir(exist_ok=True)
+        created = make_output_folder(out_dir)
     except OSError as err:
         raise OutputError(f"{folder}: cannot create the folder ({err.strerror})") from err
-    targets = [str(out_dir / f) for f in TABLE_FILES]
-    if not force:
-        for tgt in targets:
-            if Path(tgt).exists():
-                raise OutputError(f"{tgt}: already exists; use --force to overwrite it")
-    return targets
+    return targets, created
 
 
 class _TruthSpool:
@@ -743,20 +751,17 @@ class _TruthSpool:
             self._csv.writerow([t, *(_cell(x) for x in pp), *(_cell(x) for x in vv)])
         self.rows += len(t_ns)
 
-    def write(self, target: str, geo: bool) -> None:
-        """Write ``truth.csv`` atomically.
+    def write(self, stream: TextIO, geo: bool) -> None:
+        """Write ``truth.csv`` to ``stream``.
 
         The header, then the spooled rows (without velocity unless every row has one).
         """
-        from tdoa_cli.io.textout import atomic_text
-
         self._file.seek(0)
         width = 7 if self.with_velocity else 4
-        with atomic_text(target, force=True) as ft:
-            wt = csv.writer(ft, lineterminator="\n")
-            wt.writerow(truth_header(geo, self.with_velocity))
-            for row in csv.reader(self._file):
-                wt.writerow(row[:width])
+        wt = csv.writer(stream, lineterminator="\n")
+        wt.writerow(truth_header(geo, self.with_velocity))
+        for row in csv.reader(self._file):
+            wt.writerow(row[:width])
 
 
 @dataclass
@@ -899,32 +904,29 @@ def _write_measurements(
     return scan
 
 
-def _write_deployment(target: str, dep: Deployment, geo: bool) -> None:
-    """``deployment.csv``: one row per gNB, atomically."""
-    from tdoa_cli.io.textout import atomic_text
-
-    with atomic_text(target, force=True) as fd:
-        wd = csv.writer(fd, lineterminator="\n")
-        wd.writerow(deployment_header(geo))
-        gpos = _geo(dep.positions_m, dep.origin) if geo else dep.positions_m
-        rtd, rtdq = dep.rtd_offset_s, dep.rtd_quality_s
-        for j in range(dep.n_gnbs):
-            pci = int(dep.pci[j]) if dep.pci is not None and dep.pci[j] >= 0 else ""
-            wd.writerow(
-                [
-                    int(dep.gnb_ids[j]),
-                    *(_cell(float(x)) for x in gpos[j]),
-                    dep.prs.num_prb,
-                    _cell(dep.prs.subcarrier_spacing_hz),
-                    _cell(dep.prs.periodicity_s),
-                    _cell(dep.prs.carrier_frequency_hz),
-                    _cell(float(rtd[j])) if rtd is not None else "",
-                    _cell(float(rtdq[j])) if rtdq is not None else "",
-                    pci,
-                    _cell(dep.tx_power_dbm),
-                    _cell(dep.noise_floor_dbm),
-                ]
-            )
+def _write_deployment(stream: TextIO, dep: Deployment, geo: bool) -> None:
+    """``deployment.csv`` to ``stream``: one row per gNB."""
+    wd = csv.writer(stream, lineterminator="\n")
+    wd.writerow(deployment_header(geo))
+    gpos = _geo(dep.positions_m, dep.origin) if geo else dep.positions_m
+    rtd, rtdq = dep.rtd_offset_s, dep.rtd_quality_s
+    for j in range(dep.n_gnbs):
+        pci = int(dep.pci[j]) if dep.pci is not None and dep.pci[j] >= 0 else ""
+        wd.writerow(
+            [
+                int(dep.gnb_ids[j]),
+                *(_cell(float(x)) for x in gpos[j]),
+                dep.prs.num_prb,
+                _cell(dep.prs.subcarrier_spacing_hz),
+                _cell(dep.prs.periodicity_s),
+                _cell(dep.prs.carrier_frequency_hz),
+                _cell(float(rtd[j])) if rtd is not None else "",
+                _cell(float(rtdq[j])) if rtdq is not None else "",
+                pci,
+                _cell(dep.tx_power_dbm),
+                _cell(dep.noise_floor_dbm),
+            ]
+        )
 
 
 def write_tables(
@@ -946,28 +948,64 @@ def write_tables(
     written once (the first window's values); a gNB that was not a valid measurement is left out
     of the instance (the RSTD reference keeps its row, value 0, for its quality fields). A
     ``tdoa import`` of the result with ``--window K --hop H`` and ``--origin`` (the log's origin)
-    gives back the same windows. Files are written atomically; existing ones need ``force``.
+    gives back the same windows. The files are committed as one set
+    (:func:`~tdoa_cli.io.textout.commit_set`): each is written to a temporary file in ``folder``
+    first, and only when all are written are they renamed into place, with the stop signals held;
+    a failure or a stop before that removes the temporaries and leaves the old files (and a
+    ``truth.csv`` the new set has not) untouched, and removes ``folder`` again when this call
+    created it. Existing files need ``force``; without it, a file that appears at one of the
+    targets while the command runs is not overwritten (the results are kept as
+    ``NAME.kept-PID.csv``).
     One streaming pass: memory stays bounded whatever the log's length; ``progress(done,
     total)`` follows its bytes read.
     """
-    from tdoa_cli.io.textout import atomic_text
+    from tdoa_cli.io import textout
 
     if frame not in ("auto", "wgs84", "enu"):
         raise ConfigError(f"frame must be one of auto, wgs84, enu, got {frame!r}")
-    meas_path, dep_path, truth_path = _table_targets(folder, force)
-    with tempfile.TemporaryFile("w+", newline="") as spool_file:
-        spool = _TruthSpool(spool_file)
-        with atomic_text(meas_path, force=True) as fm:
-            scan = _write_measurements(path, frame, fm, spool, progress)
-        dep = scan.dep
-        assert dep is not None
-        files = [meas_path, dep_path]
-        if spool.seen:
-            files.append(truth_path)
-            spool.write(truth_path, scan.geo)
-        else:
-            Path(truth_path).unlink(missing_ok=True)
-    _write_deployment(dep_path, dep, scan.geo)
+    (meas_path, dep_path, truth_path), created = _table_targets(folder, force)
+    temps: dict[str, str] = {}  # target -> its temporary file
+
+    def temporary(target: str) -> Any:  # a GuardedWriter over a text file
+        try:
+            fd, tmp = textout.create_temporary(Path(folder), ".part")
+        except OSError as err:
+            raise OutputError(f"{target}: cannot write in {folder!r} ({err.strerror})") from err
+        temps[target] = tmp
+        textout.set_new_file_mode(tmp, target)
+        return textout.GuardedWriter(os.fdopen(fd, "w", newline="", encoding="utf-8"), target)
+
+    ok = False
+    try:
+        with tempfile.TemporaryFile("w+", newline="") as spool_file:
+            spool = _TruthSpool(spool_file)
+            with temporary(meas_path) as fm:
+                scan = _write_measurements(path, frame, fm, spool, progress)
+            dep = scan.dep
+            assert dep is not None
+            files = [meas_path, dep_path]
+            if spool.seen:
+                files.append(truth_path)
+                with temporary(truth_path) as ft:
+                    spool.write(ft, scan.geo)
+        with temporary(dep_path) as fd:
+            _write_deployment(fd, dep, scan.geo)
+        try:
+            textout.commit_set(
+                [(temps[t], t) for t in files],
+                force=force,
+                remove=() if spool.seen else (truth_path,),
+            )
+        except OSError as err:
+            raise textout.write_failed(folder, err) from err
+        ok = True
+    finally:
+        for tmp in temps.values():
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+            textout.untrack_temporary(tmp)
+        if created:
+            textout.finish_output_folder(folder, remove=not ok)
     return TablesResult(
         folder,
         files,

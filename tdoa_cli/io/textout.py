@@ -8,9 +8,11 @@ import functools
 import os
 import secrets
 import shutil
+import signal
 import stat
 import tempfile
-from collections.abc import Iterator
+import threading
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -60,16 +62,57 @@ def create_temporary(folder: str | os.PathLike[str], suffix: str) -> tuple[int, 
     raise FileExistsError(f"no free temporary name in {os.fspath(folder)!r}")
 
 
+#: Output folders this command created and has not finished (``export --format tables``): a
+#: stopped or failed command removes them again when they are still empty.
+_LIVE_FOLDERS: list[str] = []
+
+
+def make_output_folder(folder: str | os.PathLike[str]) -> bool:
+    """Create ``folder`` unless it exists; return True when this call created it.
+
+    It is noted as live before it exists (as :func:`create_temporary` does), so a signal that
+    stops the command leaves no empty folder behind (:func:`remove_temporaries`); call
+    :func:`finish_output_folder` once its contents are committed. Raises OSError.
+    """
+    path = os.path.abspath(os.fspath(folder))
+    if os.path.isdir(path):
+        return False
+    _LIVE_FOLDERS.append(path)
+    try:
+        Path(path).mkdir()
+    except FileExistsError:
+        _LIVE_FOLDERS.remove(path)
+        return False
+    except BaseException:
+        _LIVE_FOLDERS.remove(path)
+        raise
+    return True
+
+
+def finish_output_folder(folder: str | os.PathLike[str], *, remove: bool) -> None:
+    """Forget a folder of :func:`make_output_folder`; with ``remove``, remove it if still empty."""
+    path = os.path.abspath(os.fspath(folder))
+    if path in _LIVE_FOLDERS:
+        _LIVE_FOLDERS.remove(path)
+        if remove:
+            with contextlib.suppress(OSError):  # not empty: someone else put a file there
+                os.rmdir(path)
+
+
 def remove_temporaries() -> None:
     """Remove every temporary output still noted (a stopped command).
 
     Committed ones are gone from their temporary path already, so nothing but leftovers is
-    touched.
+    touched. Then the output folders this command created, when empty.
     """
     for p in list(_LIVE_TEMPORARIES):
         with contextlib.suppress(OSError):
             os.unlink(p)
     _LIVE_TEMPORARIES.clear()
+    for d in reversed(_LIVE_FOLDERS):
+        with contextlib.suppress(OSError):
+            os.rmdir(d)
+    _LIVE_FOLDERS.clear()
 
 
 def set_new_file_mode(tmp: str | os.PathLike[str], target: str | os.PathLike[str]) -> None:
@@ -100,6 +143,27 @@ def note_input(st: os.stat_result) -> None:
 def forget_inputs() -> None:
     """Start a new command: no file is an input yet (the CLI calls this for every command)."""
     _INPUTS.clear()
+    _ABSENT_OUTPUTS.clear()
+
+
+#: Output paths found absent by the command's start-up check (without ``--force``): a file there
+#: at commit time was created while the command ran, and the finished result is kept beside it.
+_ABSENT_OUTPUTS: set[str] = set()
+
+
+def note_output_absent(target: str) -> None:
+    """Remember that ``target`` did not exist when the command started (its start-up check).
+
+    :func:`atomic_text` then writes the result even when a file appeared there meanwhile, and
+    keeps it as ``NAME.kept-PID.EXT`` instead of refusing late and losing the work.
+    """
+    if not os.path.lexists(target):
+        _ABSENT_OUTPUTS.add(os.path.abspath(target))
+
+
+def appeared_during_run(target: str) -> bool:
+    """Return True when ``target`` exists now but was absent at the start-up check."""
+    return os.path.abspath(target) in _ABSENT_OUTPUTS and os.path.lexists(target)
 
 
 def _lstat(target: str) -> os.stat_result | None:
@@ -282,6 +346,100 @@ def commit_file(
         ) from None
 
 
+#: the signals that stop a command (the command line turns each into a clean stop)
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+@contextlib.contextmanager
+def stop_signals_blocked() -> Iterator[None]:
+    """Hold SIGINT, SIGTERM and SIGHUP pending for the block; they are acted on after it.
+
+    Used around a commit of several files, so that no stop lands between two renames. Only in
+    the main thread (where Python runs signal handlers) and where ``pthread_sigmask`` exists.
+    """
+    if not hasattr(signal, "pthread_sigmask") or (
+        threading.current_thread() is not threading.main_thread()
+    ):
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def _backup_name(target: str) -> str | None:
+    """Hard-link an existing ``target`` to a hidden name beside it; return that name or None."""
+    if not os.path.lexists(target):
+        return None
+    folder = os.path.dirname(os.path.abspath(target))
+    for _ in range(100):
+        path = os.path.join(folder, f".tdoa-{secrets.token_hex(6)}.old")
+        try:
+            os.link(target, path, follow_symlinks=False)
+        except FileExistsError:
+            continue
+        except OSError:  # no hard links here: the set is committed without a way back
+            return None
+        return path
+    raise FileExistsError(f"no free temporary name in {folder!r}")
+
+
+def commit_set(
+    moves: Sequence[tuple[str, str]], *, force: bool, remove: Sequence[str] = ()
+) -> None:
+    """Put several finished temporaries at their targets as one unit: all of them, or none.
+
+    ``moves`` are ``(temporary, target)`` pairs; ``remove`` are targets of the set that the new
+    set does not have (deleted, ``force`` only). The renames run with the stop signals blocked
+    (:func:`stop_signals_blocked`): a signal is acted on after the whole set is in place. Without
+    ``force`` every target must still be absent (no-replace renames); a file that appeared at one
+    of them while the command ran rolls the set back, every result is kept beside its target as
+    ``NAME.kept-PID.EXT`` and the :class:`OutputError` names them. With ``force`` the old files
+    are linked to hidden backups first, so any failure puts every old file back. A failure
+    leaves the temporaries at their temporary paths (the caller removes them).
+    """
+    done: list[tuple[str | None, str, str | None]] = []  # (temporary, target, backup)
+    with stop_signals_blocked():
+        try:
+            for tgt in remove:
+                if not force and os.path.lexists(tgt):
+                    raise FileExistsError(errno.EEXIST, os.strerror(errno.EEXIST), tgt)
+            for tmp, tgt in moves:
+                if force:
+                    backup = _backup_name(tgt)
+                    done.append((tmp, tgt, backup))
+                    os.replace(tmp, tgt)
+                else:
+                    rename_noreplace(tmp, tgt)
+                    done.append((tmp, tgt, None))
+            for tgt in remove:
+                if os.path.lexists(tgt):
+                    done.append((None, tgt, _backup_name(tgt)))
+                    os.unlink(tgt)
+        except BaseException as exc:
+            for d_tmp, d_tgt, d_backup in reversed(done):
+                with contextlib.suppress(OSError):
+                    if d_tmp is not None and not os.path.lexists(d_tmp):
+                        os.rename(d_tgt, d_tmp)  # the new file back to its temporary path
+                    if d_backup is not None:
+                        os.replace(d_backup, d_tgt)  # the old file back at its place
+            if isinstance(exc, FileExistsError):
+                kept = [keep_result(tmp, tgt) for tmp, tgt in moves if os.path.lexists(tmp)]
+                clash = exc.filename if isinstance(exc.filename, str) else moves[0][1]
+                raise OutputError(
+                    f"{clash}: was created by another program while this command ran; not "
+                    f"overwritten and no file of the set committed (use --force to overwrite), "
+                    f"the results are in {', '.join(kept)}"
+                ) from None
+            raise
+        for _, _, backup in done:
+            if backup is not None:
+                with contextlib.suppress(OSError):
+                    os.unlink(backup)
+
+
 def copy_into(tmp: str | os.PathLike[str], target: str) -> None:
     """Write the finished ``tmp`` into the device or FIFO ``target`` (never renamed over)."""
     fd = os.open(target, os.O_WRONLY | os.O_NOCTTY)
@@ -348,10 +506,13 @@ class GuardedWriter:
 
 
 @contextlib.contextmanager
-def atomic_text(target: str, *, force: bool = True, binary: bool = False) -> Iterator[TextIO]:
+def atomic_text(target: str, *, force: bool = False, binary: bool = False) -> Iterator[TextIO]:
     """Open ``target`` for writing through a temporary file that replaces it only on success.
 
     A device or FIFO is written to directly; see :func:`check_target`, :func:`commit_file`).
+    Without ``force`` an existing target is refused at once, unless it appeared after the
+    command's start-up check (:func:`note_output_absent`): then the result is written and kept
+    beside it (the no-clobber commit fails and says where).
     """
     p = Path(target)
     folder = p.parent if str(p.parent) else Path(".")
@@ -359,7 +520,8 @@ def atomic_text(target: str, *, force: bool = True, binary: bool = False) -> Ite
         raise OutputError(
             f"{target}: folder {str(folder)!r} does not exist; create it or choose another path"
         )
-    special = check_target(target, force=force)
+    late = not force and appeared_during_run(target)
+    special = False if late else check_target(target, force=force)
     if special:  # a pipe or device (maybe /dev/fd/N): the result is spooled in the temp folder
         folder = Path(tempfile.gettempdir())
     try:

@@ -509,7 +509,7 @@ def evaluate(
         if output and output != "-":
             from tdoa_cli.io.textout import atomic_text
 
-            with atomic_text(output) as fh:
+            with atomic_text(output, force=force) as fh:
                 _render_tables(result, fh)
         else:
             _render_tables(result, sys.stdout)
@@ -522,9 +522,10 @@ def evaluate(
             title="tdoa evaluate: normalised error by scenario, K and method",
             header=header if fmt == "json" else None,
             output=output,
+            force=force,
         )
     if plot_path is not None:
-        ev.plot_study(result, plot_path)
+        ev.plot_study(result, plot_path, force=force)
         say(f"wrote {plot_path}")
 
 

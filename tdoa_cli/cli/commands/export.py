@@ -107,7 +107,7 @@ def export_command(
         from tdoa_cli.cli.tools import emit_rows
 
         rows = ex.csv_rows(tracks, chains)
-        emit_rows("csv", list(ex.CSV_COLUMNS), rows, output=output)
+        emit_rows("csv", list(ex.CSV_COLUMNS), rows, output=output, force=force)
         n = len(rows)
     elif fmt == "parquet":
         n = ex.write_parquet(tracks, output, chains, force=force)
