@@ -144,6 +144,29 @@ def test_export_does_not_overwrite_a_file_created_during_the_run(
     assert not list(tmp_path.glob(".tdoa-*"))
 
 
+@pytest.mark.parametrize(
+    ("args", "name"),
+    [
+        (["report", "{log}", "--format", "csv", "--bootstrap", "20", "-o", "r.csv"], "r.csv"),
+        (["report", "{log}", "--format", "json", "--bootstrap", "20", "-o", "r.json"], "r.json"),
+        (["plot", "{log}", "-o", "p.png"], "p.png"),
+    ],
+    ids=["report-csv", "report-json", "plot"],
+)
+def test_other_text_outputs_do_not_overwrite_a_file_created_during_the_run(
+    logs: dict[str, Path], tmp_path: Path, args: list[str], name: str
+) -> None:
+    if args[0] == "plot":
+        pytest.importorskip("matplotlib")
+    proc = _held([str(logs["a"]) if a == "{log}" else a for a in args], tmp_path)
+    (tmp_path / name).write_text("precious\n")
+    code, err = _release(proc)
+    assert code == 1 and "not overwritten" in err and err.count("\n") == 1, err
+    assert (tmp_path / name).read_text() == "precious\n"
+    (kept,) = _kept(err, tmp_path)
+    assert len(kept.read_bytes()) > 100
+
+
 def test_export_with_force_replaces_a_file_created_during_the_run(
     logs: dict[str, Path], tmp_path: Path
 ) -> None:
@@ -205,23 +228,29 @@ def test_a_file_present_from_the_start_is_refused_before_any_work(tmp_path: Path
     assert out.read_text() == "precious\n" and sorted(os.listdir(tmp_path)) == ["r.csv"]
 
 
-@pytest.mark.parametrize("fmt", ["csv", "table"])
+@pytest.mark.parametrize("fmt", ["csv", "table", "plot"])
 def test_evaluate_does_not_overwrite_a_file_created_during_the_study(
     tmp_path: Path, fmt: str
 ) -> None:
+    if fmt == "plot":
+        pytest.importorskip("matplotlib")
+    name = "ev.png" if fmt == "plot" else "ev.txt"
     args = [
         "evaluate", "--scenario", "paper-30m-90kmh", "--runs", "4", "--deployments", "1",
         "-k", "2", "-m", "ages", "--bootstrap", "20", "--jobs", "1", "--no-bounds",
-        "--format", fmt, "-o", "ev.txt",
+        *(["--format", "csv", "--plot", name] if fmt == "plot" else ["--format", fmt, "-o", name]),
     ]  # fmt: skip
     proc = _held(args, tmp_path)
-    (tmp_path / "ev.txt").write_text("precious\n")
+    (tmp_path / name).write_text("precious\n")
     code, err = _release(proc)
     assert code == 1, err
     assert "not overwritten" in err and err.count("\n") == 1, err
-    assert (tmp_path / "ev.txt").read_text() == "precious\n"
+    assert (tmp_path / name).read_text() == "precious\n"
     (kept,) = _kept(err, tmp_path)
-    assert "ages" in kept.read_text()
+    if fmt == "plot":
+        assert kept.read_bytes().startswith(b"\x89PNG")
+    else:
+        assert "ages" in kept.read_text()
 
 
 # --------------------------------------------------------------------------------------------
