@@ -2,7 +2,8 @@
 
 The fast parser must give the same records for every chunk of the sample logs and of a denoised
 log, and, on seeded random damage of chunk contents (CRC cleared, so that the bytes are parsed),
-either the same records or the same exception as ``breakup_chunk``.
+either the same records as ``breakup_chunk`` or a ``ChunkDamageError`` (stricter than mcap: a record
+a chunk does not hold, or one that runs past the chunk, is damage named as such).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from tdoa_cli.cli.main import main
-from tdoa_cli.io.logio import _decompress_bounded, chunk_records
+from tdoa_cli.io.logio import ChunkDamageError, _decompress_bounded, chunk_records
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLES = sorted((ROOT / "sample_logs").glob("*.mcap"))
@@ -100,7 +101,7 @@ def test_random_damage_same_outcome_as_mcap() -> None:
     rng = random.Random(17)
     base = plain_chunks(SAMPLES[0])[0]
     extra = _chunk_with_schema_and_channel()
-    differ = 0
+    differ = damaged = strict = 0
     for trial in range(400):
         src = base if trial % 2 else extra
         data = bytearray(src.data[: 4000 if src is base else None])
@@ -116,6 +117,27 @@ def test_random_damage_same_outcome_as_mcap() -> None:
         chunk = dataclasses.replace(src, data=bytes(data), uncompressed_crc=0)
         got = outcome(chunk_records, chunk)
         ref = outcome(lambda c: breakup_chunk(c, validate_crc=True), chunk)
-        assert got == ref, trial
+        if got[0] == "ok":  # what we read, mcap reads the same way
+            assert got == ref, trial
+        else:  # damage is ours to name, never mcap's EndOfFile (a false "truncated")
+            assert got[1] is ChunkDamageError, (trial, got)
+            strict += ref[0] == "ok"  # mcap skipped a foreign opcode or read on past a length
         differ += got[0] == "ok" and got[1] != breakup_chunk(src, validate_crc=True)
-    assert differ > 50  # the damage reached the parser
+        damaged += got[0] == "error"
+    assert differ > 50 and damaged > 50  # the damage reached the parser
+    assert strict < damaged  # most damage mcap also refuses
+
+
+def test_zeros_and_foreign_opcodes_are_damage_at_once() -> None:
+    """A run of zeros is 9-byte records of the reserved opcode 0x00: mcap's reader skips them
+    one by one (100 MB: 103 s) and then reports the chunk's end as the file's; ours stops at the
+    first."""
+    zeros = dataclasses.replace(
+        _chunk_with_schema_and_channel(), data=bytes(1 << 20), uncompressed_crc=0
+    )
+    with pytest.raises(ChunkDamageError, match="opcode 0x00 at byte 0 "):
+        chunk_records(zeros)
+    private = bytes([0x80]) + bytes(8)
+    with pytest.raises(ChunkDamageError, match="opcode 0x80"):
+        chunk_records(dataclasses.replace(zeros, data=private))
+    assert breakup_chunk(dataclasses.replace(zeros, data=private), validate_crc=True) == []

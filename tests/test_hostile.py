@@ -319,7 +319,8 @@ def test_chunk_holding_more_than_it_claims_stops_at_the_claim(
     path = _one_message_log(tmp_path / "liar.mcap", b" " * (8 << 20), compression)
     _set_chunk_claim(path, 1 << 20)
     r = cli("info", str(path))
-    assert r.exit_code == 1 and "decompresses to more bytes" in r.stderr, r.stderr
+    # the message's record head already runs past the claim, in the first piece of output
+    assert r.exit_code == 1 and "past the 1048576 bytes the chunk claims" in r.stderr, r.stderr
 
 
 @pytest.mark.parametrize("compression", ["", "zstd"])
@@ -332,6 +333,123 @@ def test_message_padded_with_whitespace_is_refused(tmp_path: Path, compression: 
     r = cli("info", str(path))
     want = "exceeds the limit" if compression == "" else "decompression bomb"
     assert r.exit_code == 1 and want in r.stderr, r.stderr
+
+
+def _raw_chunk_log(path: Path, records: bytes, compression: str, claim: int | None = None) -> Path:
+    """An MCAP whose one chunk holds ``records`` (any bytes; claimed honestly or ``claim``) and a
+    footer."""
+    import lz4.frame
+    import zstandard
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Chunk, DataEnd, Footer, Header
+
+    packed = {
+        "lz4": lz4.frame.compress,
+        "zstd": zstandard.ZstdCompressor().compress,
+        "": bytes,
+    }[compression](records)
+    b = RecordBuilder()
+    Header(profile="", library="test").write(b)
+    Chunk(
+        compression=compression,
+        data=packed,
+        message_start_time=0,
+        message_end_time=0,
+        uncompressed_crc=0,
+        uncompressed_size=len(records) if claim is None else claim,
+    ).write(b)
+    DataEnd(data_section_crc=0).write(b)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(b)
+    path.write_bytes(b"\x89MCAP0\r\n" + b.end() + b"\x89MCAP0\r\n")
+    return path
+
+
+class _CountingLz4:
+    """Replaces ``lz4.frame.LZ4FrameDecompressor``, counting the bytes it produces."""
+
+    real: Any = None
+    produced = 0
+
+    def __init__(self) -> None:
+        self._inner = _CountingLz4.real()
+        self.eof = False
+
+    def decompress(self, data: bytes, max_length: int = -1) -> bytes:
+        out: bytes = self._inner.decompress(data, max_length=max_length)
+        self.eof = self._inner.eof
+        _CountingLz4.produced += len(out)
+        return out
+
+
+@pytest.fixture
+def lz4_counter(monkeypatch: pytest.MonkeyPatch) -> type[_CountingLz4]:
+    import lz4.frame
+
+    _CountingLz4.real = lz4.frame.LZ4FrameDecompressor
+    _CountingLz4.produced = 0
+    monkeypatch.setattr(lz4.frame, "LZ4FrameDecompressor", _CountingLz4)
+    return _CountingLz4
+
+
+def test_lz4_chunk_of_zeros_within_the_limits_is_damage(
+    tmp_path: Path, lz4_counter: type[_CountingLz4]
+) -> None:
+    """lz4 packs zeros only ~255:1, so 32 MB of them (~130 kB) pass the ratio and size limits.
+    They are not records (opcode 0x00 is reserved): one line naming the damage, not a false
+    "truncated", and refused after the first piece of output, not all 32 MB (issue 19 review:
+    100 MB took 103 s and said "truncated")."""
+    n = 32_000_000
+    path = _raw_chunk_log(tmp_path / "zeros.mcap", bytes(n), "lz4")
+    assert path.stat().st_size * logio.MAX_CHUNK_RATIO > n  # within the ratio
+    for args in (("info",), ("report",), ("denoise", "-o", "-")):
+        lz4_counter.produced = 0
+        r = cli(args[0], str(path), *args[1:])
+        assert r.exit_code == 1, (args, r.stderr)
+        assert r.stderr.count("\n") == 1 and str(path) in r.stderr, r.stderr
+        assert "opcode 0x00" in r.stderr and "truncated" not in r.stderr, r.stderr
+        assert 0 < lz4_counter.produced <= 2 << 20, lz4_counter.produced
+
+
+@pytest.mark.parametrize("compression", ["", "zstd", "lz4"])
+def test_chunk_records_running_past_its_end_are_damage_not_truncation(
+    tmp_path: Path, compression: str
+) -> None:
+    """A message whose length runs past its chunk's end, in a file with its footer."""
+    head = bytes([0x05]) + (5000).to_bytes(8, "little")
+    path = _raw_chunk_log(tmp_path / "long.mcap", head + bytes(100), compression)
+    r = cli("info", str(path))
+    assert r.exit_code == 1 and r.stderr.count("\n") == 1, r.stderr
+    assert str(path) in r.stderr and "runs to byte 5009" in r.stderr, r.stderr
+    assert "truncated" not in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4"])
+def test_valid_records_followed_by_more_than_the_claim(tmp_path: Path, compression: str) -> None:
+    """The claim ends exactly after a valid message; the decompressor has more: one byte past the
+    claim is enough to tell."""
+    message = (1).to_bytes(2, "little") + bytes(20) + b"{}"
+    record = bytes([0x05]) + len(message).to_bytes(8, "little") + message
+    path = _raw_chunk_log(tmp_path / "more.mcap", record + bytes(1 << 20), compression, len(record))
+    r = cli("info", str(path))
+    assert r.exit_code == 1 and r.stderr.count("\n") == 1, r.stderr
+    assert f"decompresses to more bytes, not the {len(record)} it claims" in r.stderr, r.stderr
+
+
+def test_message_padded_with_whitespace_in_lz4_is_refused_early(
+    tmp_path: Path, lz4_counter: type[_CountingLz4], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """lz4's ratio does not give a padded message away (256 MiB peaked at 848 MB): its record
+    length does, in the first piece of output. The limit is lowered to keep the test small."""
+    monkeypatch.setattr(logio, "MAX_MESSAGE_BYTES", 1 << 20)
+    pad = 16 << 20
+    data = b'{"window_id": 0' + b" " * pad + b"}"
+    path = _one_message_log(tmp_path / "padded.mcap", data, "lz4")
+    assert path.stat().st_size * logio.MAX_CHUNK_RATIO > pad  # within the ratio
+    r = cli("info", str(path))
+    assert r.exit_code == 1 and r.stderr.count("\n") == 1, r.stderr
+    assert f"a message of {len(data)} bytes exceeds the limit of {1 << 20}" in r.stderr, r.stderr
+    assert str(path) in r.stderr
+    assert 0 < lz4_counter.produced <= 2 << 20, lz4_counter.produced
 
 
 # --------------------------------------------------------------------------------------------

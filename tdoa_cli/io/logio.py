@@ -156,11 +156,56 @@ def describe_damage(err: BaseException) -> str:
     return f"damaged MCAP data ({name}{': ' + text if text else ''})"
 
 
+#: Output produced by one decompressor call: the chunk's record heads are checked piece by piece,
+#: so a chunk whose records are not valid is refused after about this much output, not after all
+#: of it (an lz4 chunk holds at most about 255 times its size: a few MB may decompress to 1 GiB).
+_DECOMPRESS_PIECE_BYTES = 1 << 20
+#: The opcodes a chunk may hold (the MCAP specification lists Schema, Channel and Message).
+_CHUNK_OPCODES = frozenset((Opcode.SCHEMA, Opcode.CHANNEL, 0x05))
+
+
+class ChunkDamageError(ValueError):
+    """The records inside a chunk are not laid out as MCAP lays them out (the text says how)."""
+
+
+def _check_heads(data: bytes | bytearray, pos: int, claimed: int) -> int:
+    """Check the record heads of a chunk's records from ``pos`` on; return the next head's offset.
+
+    Each complete head must have an opcode a chunk holds (:data:`_CHUNK_OPCODES`), a length of at
+    most one :data:`MAX_MESSAGE_BYTES` message, and end within the ``claimed`` chunk size.
+    """
+    head = _RECORD_HEAD.unpack_from
+    have = len(data)
+    while pos + _RECORD_HEAD_BYTES <= have:
+        opcode, length = head(data, pos)
+        if opcode not in _CHUNK_OPCODES:
+            raise ChunkDamageError(
+                f"a chunk holds a record with opcode 0x{opcode:02x} at byte {pos} of its data "
+                "(a chunk holds only schemas, channels and messages): the file is corrupted"
+            )
+        if length > MAX_MESSAGE_BYTES + _MESSAGE_FIXED_BYTES:
+            what = "a message of" if opcode == 0x05 else "a record of"
+            size = length - _MESSAGE_FIXED_BYTES if opcode == 0x05 else length
+            raise LogFormatError(
+                f"{what} {size} bytes exceeds the limit of {MAX_MESSAGE_BYTES} bytes; refusing it"
+            )
+        pos += _RECORD_HEAD_BYTES + length
+        if pos > claimed:
+            raise ChunkDamageError(
+                f"a chunk's record runs to byte {pos}, past the {claimed} bytes the chunk claims: "
+                "the file is corrupted"
+            )
+    return pos
+
+
 def _decompress_bounded(chunk: Chunk, name: str) -> bytes:
     """Return a chunk's records, decompressed with an output limit.
 
     The limit is :data:`MAX_CHUNK_BYTES`, ratio :data:`MAX_CHUNK_RATIO`: the claimed size is
-    checked before any work, and the decompressor never produces more than the claim.
+    checked before any work, and the decompressor never produces more than the claim. The output
+    comes in pieces of :data:`_DECOMPRESS_PIECE_BYTES` whose record heads are checked as they
+    arrive (:func:`_check_heads`): a chunk of zeros, or one message longer than
+    :data:`MAX_MESSAGE_BYTES`, is refused after its first piece.
     """
     claimed = int(chunk.uncompressed_size)
     allowed = min(
@@ -173,26 +218,46 @@ def _decompress_bounded(chunk: Chunk, name: str) -> bytes:
             "a possible decompression bomb"
         )
     if chunk.compression == "":
-        data = chunk.data
-    elif chunk.compression == "zstd":
+        return chunk.data
+    if chunk.compression == "zstd":
         reader = zstandard.ZstdDecompressor().stream_reader(chunk.data, read_across_frames=True)
-        data = reader.read(claimed + 1)
-        while len(data) <= claimed:
-            more = reader.read(claimed + 1 - len(data))
-            if not more:
-                break
-            data += more
+
+        def piece(n: int) -> bytes:
+            return bytes(reader.read(n))
+
     elif chunk.compression == "lz4":
         import lz4.frame
 
-        data = lz4.frame.LZ4FrameDecompressor().decompress(chunk.data, max_length=claimed + 1)
+        lz4d = lz4.frame.LZ4FrameDecompressor()
+        pending = [chunk.data]
+
+        def piece(n: int) -> bytes:
+            if lz4d.eof:
+                return b""
+            return bytes(lz4d.decompress(pending.pop() if pending else b"", max_length=n))
+
     else:
         raise LogFormatError(f"{name}: unsupported chunk compression {chunk.compression!r}")
-    if len(data) != claimed:
+    buf = bytearray()
+    pos = 0
+    try:
+        while len(buf) <= claimed:
+            more = piece(min(_DECOMPRESS_PIECE_BYTES, claimed + 1 - len(buf)))
+            if not more:
+                break
+            buf += more
+            pos = _check_heads(buf, pos, claimed)
+    except ChunkDamageError as err:
+        raise LogFormatError(f"{name}: {err}") from err
+    except LogFormatError as err:
+        raise LogFormatError(f"{name}: {err}") from err
+    if len(buf) != claimed:
         raise LogFormatError(
-            f"{name}: a chunk decompresses to {'more' if len(data) > claimed else len(data)} "
+            f"{name}: a chunk decompresses to {'more' if len(buf) > claimed else len(buf)} "
             f"bytes, not the {claimed} it claims: the file is corrupted"
         )
+    data = bytes(buf)
+    del buf
     return data
 
 
@@ -211,9 +276,13 @@ def chunk_records(chunk: Chunk) -> list[Any]:
     The same records (``Message``, ``Schema``, ``Channel``; other opcodes skipped) and the same
     CRC check, with the messages parsed by one ``struct`` unpack each instead of the reader's
     field-by-field stream reads (about a third of a ``report`` pass, ``docs/benchmarks.md``).
-    Schemas and channels in a chunk are rare and parsed by ``mcap`` itself. Anything unusual (a
-    CRC mismatch, a record running past the chunk's end, a message shorter than its fixed
-    fields) is left to ``breakup_chunk``, which raises or reads it as it always did.
+    Schemas and channels in a chunk are rare and parsed by ``mcap`` itself. A CRC mismatch is
+    left to ``breakup_chunk``, which raises its ``CRCValidationError``. Records that are not laid
+    out as the specification says (a record running past the chunk's end, a message shorter than
+    its fixed fields, an opcode a chunk does not hold, e.g. the reserved 0x00 of a run of zeros, a
+    schema or channel whose fields do not fill its length) raise :class:`ChunkDamageError` at
+    once: ``breakup_chunk`` would skip foreign opcodes one by one, read on past a damaged length,
+    and report the chunk's end as the end of the file (a false "truncated").
     """
     data = chunk.data
     if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
@@ -228,15 +297,23 @@ def chunk_records(chunk: Chunk) -> list[Any]:
     pos = 0
     while pos < end:
         if pos + _RECORD_HEAD_BYTES > end:
-            return breakup_chunk(chunk, validate_crc=True)
+            raise ChunkDamageError(
+                f"a chunk ends {end - pos} bytes into a record head: the file is corrupted"
+            )
         opcode, length = head(data, pos)
         start = pos + _RECORD_HEAD_BYTES
         pos = start + length
         if pos > end:
-            return breakup_chunk(chunk, validate_crc=True)
+            raise ChunkDamageError(
+                f"a chunk's record runs to byte {pos}, past the {end} bytes the chunk claims: "
+                "the file is corrupted"
+            )
         if opcode == _OP_MESSAGE:
             if length < _MESSAGE_FIXED_BYTES:
-                return breakup_chunk(chunk, validate_crc=True)
+                raise ChunkDamageError(
+                    f"a message of {length} bytes in a chunk is shorter than its "
+                    f"{_MESSAGE_FIXED_BYTES} bytes of fixed fields: the file is corrupted"
+                )
             channel_id, sequence, log_time, publish_time = fixed(data, start)
             append(
                 Message(
@@ -253,8 +330,18 @@ def chunk_records(chunk: Chunk) -> list[Any]:
             except _DAMAGE_ERRORS:
                 rec = None
             if rec is None or stream.count != length:  # not as the spec lays it out
-                return breakup_chunk(chunk, validate_crc=True)
+                kind = "schema" if opcode == Opcode.SCHEMA else "channel"
+                raise ChunkDamageError(
+                    f"a {kind} record in a chunk does not fill its {length} bytes: the file is "
+                    "corrupted"
+                )
             append(rec)
+        else:
+            raise ChunkDamageError(
+                f"a chunk holds a record with opcode 0x{opcode:02x} at byte {pos - length - 9} of "
+                "its data (a chunk holds only schemas, channels and messages): the file is "
+                "corrupted"
+            )
     return out
 
 
@@ -822,7 +909,10 @@ class InputLog:
             if isinstance(record, Chunk):
                 data = _decompress_bounded(record, name)
                 plain = dataclasses.replace(record, compression="", data=data)
-                inner = chunk_records(plain)
+                try:
+                    inner = chunk_records(plain)
+                except ChunkDamageError as err:
+                    raise LogFormatError(f"{name}: {err}") from err
                 if len(data) <= MAX_MESSAGE_BYTES:  # no record in it can be larger
                     yield from inner
                     continue
