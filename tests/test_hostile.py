@@ -319,8 +319,17 @@ def test_chunk_holding_more_than_it_claims_stops_at_the_claim(
     path = _one_message_log(tmp_path / "liar.mcap", b" " * (8 << 20), compression)
     _set_chunk_claim(path, 1 << 20)
     r = cli("info", str(path))
-    # the message's record head already runs past the claim, in the first piece of output
-    assert r.exit_code == 1 and "past the 1048576 bytes the chunk claims" in r.stderr, r.stderr
+    assert r.exit_code == 1 and "decompresses to more bytes" in r.stderr, r.stderr
+
+
+def test_large_lz4_chunk_whose_message_runs_past_its_claim(tmp_path: Path) -> None:
+    """A claim above the one-piece size (within lz4's ratio; zstd's ratio refuses it): the
+    message's record head already says it runs past."""
+    path = _one_message_log(tmp_path / "liar.mcap", b" " * (8 << 20), "lz4")
+    _set_chunk_claim(path, 5 << 20)
+    r = cli("info", str(path))
+    assert r.exit_code == 1 and r.stderr.count("\n") == 1, r.stderr
+    assert f"past the {5 << 20} bytes the chunk claims" in r.stderr, r.stderr
 
 
 @pytest.mark.parametrize("compression", ["", "zstd"])

@@ -13,8 +13,9 @@ plus a sample as real subprocesses.
 Hostile families beyond byte damage, each generating its inputs in code (issue 19):
 
 - ``bomb``: small MCAPs whose zstd or lz4 chunk decompresses to far more than its size (an
-  honest 32 MiB of zeros, a claim of 3.25 GB, a chunk holding more than it claims), and a valid
-  message padded with whitespace past the 64 MiB message limit (plain, and 256 MiB in zstd):
+  honest 32 MiB of zeros, a claim of 3.25 GB, a chunk holding more than it claims, an lz4 chunk
+  of 48 MB of zeros within the limits), and a valid message padded with whitespace past the
+  64 MiB message limit (plain, and 256 MiB in zstd and lz4):
   every command must give a clean error (exit 0 is ``undetected-damage``, the alarm ``hang``);
 - ``values``: hostile cells (huge exponents, overflow, Unicode digits, control characters,
   formula prefixes) in a ``tdoa import`` measurement table, and formula / control text as a
@@ -332,7 +333,7 @@ def make_cases(bases: dict[str, bytes], *, seed: int, quick: bool) -> list[Case]
         cases.append(Case(name, "magic", "set", size - 8, b"\x00" * 8))
         cases.append(Case(name, "magic", "set", 0, b"PK\x03\x04xxxx"))
     cases = [dataclasses.replace(c, sample=(i % SAMPLE_EVERY == 0)) for i, c in enumerate(cases)]
-    # bombs: every command on each (they are few); --quick leaves out the two padded messages
+    # bombs: every command on each (they are few); --quick leaves out the padded messages
     # (64 MiB written per run, 256 MiB built: seconds each), which tests/test_hostile.py covers
     bombs = [r for r in BOMBS if not (quick and r.startswith("pad-"))]
     cases += [Case("toa", "bomb", "bomb", 0, sample=True, note=r) for r in bombs]
@@ -354,9 +355,14 @@ BOMBS: dict[str, tuple[str, bytes | str, int | None]] = {
     "lz4-more-than-claimed": ("lz4", "spaces:8388608", 1 << 20),
     # lz4 compresses zeros at most ~255:1: 16 MiB of zeros is within the ratio, not a message
     "lz4-zeros-honest": ("lz4", "zeros:16777216", None),
+    # a chunk whose records are 48 MB of zeros (not records: opcode 0x00), honestly claimed:
+    # within the ratio and size limits for lz4 (~190 kB); damage, refused at its first piece
+    "lz4-zero-chunk-48MB": ("lz4", "chunk-zeros:48000000", None),
     # a valid measurement message padded with whitespace past the 64 MiB message limit
     "pad-plain-64MiB": ("", "pad:67108865", None),
     "pad-zstd-256MiB": ("zstd", "pad:268435456", None),
+    # in lz4 the ratio does not give it away (~1 MB): its record length does
+    "pad-lz4-256MiB": ("lz4", "pad:268435456", None),
 }
 
 
@@ -370,6 +376,30 @@ def _bomb_payload(spec: str) -> bytes:
     return b'{"window_id": 0' + b" " * size + b"}"
 
 
+def _zero_chunk_file(compression: str, size: int) -> bytes:
+    """An MCAP (header, one chunk, footer) whose chunk holds ``size`` zero bytes, claimed."""
+    import lz4.frame
+    import zstandard
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Chunk, DataEnd, Footer, Header
+
+    pack = {"lz4": lz4.frame.compress, "zstd": zstandard.ZstdCompressor().compress}[compression]
+    b = RecordBuilder()
+    Header(profile="", library="damage-campaign-bomb").write(b)
+    Chunk(
+        compression=compression,
+        data=pack(bytes(size)),
+        message_start_time=0,
+        message_end_time=0,
+        uncompressed_crc=0,
+        uncompressed_size=size,
+    ).write(b)
+    DataEnd(data_section_crc=0).write(b)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(b)
+    magic = b"\x89MCAP0\r\n"
+    return magic + b.end() + magic
+
+
 @functools.lru_cache(maxsize=2)
 def build_bomb(recipe: str, base: bytes) -> bytes:
     """The bytes of one bomb file: the real log ``base`` rewritten into one chunk with the
@@ -380,6 +410,8 @@ def build_bomb(recipe: str, base: bytes) -> bytes:
 
     compression, payload, claim = BOMBS[recipe]
     assert isinstance(payload, str)
+    if payload.startswith("chunk-zeros:"):
+        return _zero_chunk_file(compression, int(payload.split(":")[1]))
     kinds = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "": CompressionType.NONE}
     fh = io.BytesIO()
     w = Writer(

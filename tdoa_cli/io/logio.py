@@ -160,6 +160,10 @@ def describe_damage(err: BaseException) -> str:
 #: so a chunk whose records are not valid is refused after about this much output, not after all
 #: of it (an lz4 chunk holds at most about 255 times its size: a few MB may decompress to 1 GiB).
 _DECOMPRESS_PIECE_BYTES = 1 << 20
+#: Chunks claiming at most this much are decompressed in one piece and checked by
+#: :func:`chunk_records` alone (the bytes held are bounded by it; tdoa writes 1 MiB chunks, and a
+#: second pass over their heads cost about a third of decompressing and parsing them).
+_CHECK_HEADS_ABOVE_BYTES = 4 << 20
 #: The opcodes a chunk may hold (the MCAP specification lists Schema, Channel and Message).
 _CHUNK_OPCODES = frozenset((Opcode.SCHEMA, Opcode.CHANNEL, 0x05))
 
@@ -203,9 +207,10 @@ def _decompress_bounded(chunk: Chunk, name: str) -> bytes:
 
     The limit is :data:`MAX_CHUNK_BYTES`, ratio :data:`MAX_CHUNK_RATIO`: the claimed size is
     checked before any work, and the decompressor never produces more than the claim. The output
-    comes in pieces of :data:`_DECOMPRESS_PIECE_BYTES` whose record heads are checked as they
-    arrive (:func:`_check_heads`): a chunk of zeros, or one message longer than
-    :data:`MAX_MESSAGE_BYTES`, is refused after its first piece.
+    of a chunk claiming more than :data:`_CHECK_HEADS_ABOVE_BYTES` comes in pieces of
+    :data:`_DECOMPRESS_PIECE_BYTES` whose record heads are checked as they arrive
+    (:func:`_check_heads`): a chunk of zeros, or one message longer than
+    :data:`MAX_MESSAGE_BYTES`, is refused after the piece that shows it.
     """
     claimed = int(chunk.uncompressed_size)
     allowed = min(
@@ -240,13 +245,16 @@ def _decompress_bounded(chunk: Chunk, name: str) -> bytes:
         raise LogFormatError(f"{name}: unsupported chunk compression {chunk.compression!r}")
     buf = bytearray()
     pos = 0
+    check = claimed > _CHECK_HEADS_ABOVE_BYTES
+    step = _DECOMPRESS_PIECE_BYTES if check else claimed + 1
     try:
         while len(buf) <= claimed:
-            more = piece(min(_DECOMPRESS_PIECE_BYTES, claimed + 1 - len(buf)))
+            more = piece(min(step, claimed + 1 - len(buf)))
             if not more:
                 break
             buf += more
-            pos = _check_heads(buf, pos, claimed)
+            if check:
+                pos = _check_heads(buf, pos, claimed)
     except ChunkDamageError as err:
         raise LogFormatError(f"{name}: {err}") from err
     except LogFormatError as err:
