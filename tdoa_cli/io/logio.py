@@ -162,7 +162,7 @@ def describe_damage(err: BaseException) -> str:
 _DECOMPRESS_PIECE_BYTES = 1 << 20
 #: Chunks claiming at most this much are decompressed in one piece and checked by
 #: :func:`chunk_records` alone (the bytes held are bounded by it; tdoa writes 1 MiB chunks, and a
-#: second pass over their heads cost about a third of decompressing and parsing them).
+#: second pass over their heads and a copy of the output would slow every reading pass).
 _CHECK_HEADS_ABOVE_BYTES = 4 << 20
 #: The opcodes a chunk may hold (the MCAP specification lists Schema, Channel and Message).
 _CHUNK_OPCODES = frozenset((Opcode.SCHEMA, Opcode.CHANNEL, 0x05))
@@ -228,7 +228,7 @@ def _decompress_bounded(chunk: Chunk, name: str) -> bytes:
         reader = zstandard.ZstdDecompressor().stream_reader(chunk.data, read_across_frames=True)
 
         def piece(n: int) -> bytes:
-            return bytes(reader.read(n))
+            return reader.read(n)
 
     elif chunk.compression == "lz4":
         import lz4.frame
@@ -239,34 +239,41 @@ def _decompress_bounded(chunk: Chunk, name: str) -> bytes:
         def piece(n: int) -> bytes:
             if lz4d.eof:
                 return b""
-            return bytes(lz4d.decompress(pending.pop() if pending else b"", max_length=n))
+            return cast(bytes, lz4d.decompress(pending.pop() if pending else b"", max_length=n))
 
     else:
         raise LogFormatError(f"{name}: unsupported chunk compression {chunk.compression!r}")
+    if claimed <= _CHECK_HEADS_ABOVE_BYTES:  # in one piece, as bytes (no copy)
+        data = piece(claimed + 1)
+        while len(data) <= claimed:
+            more = piece(claimed + 1 - len(data))
+            if not more:
+                break
+            data += more
+    else:
+        data = _decompress_checked(piece, claimed, name)
+    if len(data) != claimed:
+        raise LogFormatError(
+            f"{name}: a chunk decompresses to {'more' if len(data) > claimed else len(data)} "
+            f"bytes, not the {claimed} it claims: the file is corrupted"
+        )
+    return data
+
+
+def _decompress_checked(piece: Callable[[int], bytes], claimed: int, name: str) -> bytes:
+    """Decompress in pieces, checking the record heads as they come (:func:`_check_heads`)."""
     buf = bytearray()
     pos = 0
-    check = claimed > _CHECK_HEADS_ABOVE_BYTES
-    step = _DECOMPRESS_PIECE_BYTES if check else claimed + 1
     try:
         while len(buf) <= claimed:
-            more = piece(min(step, claimed + 1 - len(buf)))
+            more = piece(min(_DECOMPRESS_PIECE_BYTES, claimed + 1 - len(buf)))
             if not more:
                 break
             buf += more
-            if check:
-                pos = _check_heads(buf, pos, claimed)
-    except ChunkDamageError as err:
+            pos = _check_heads(buf, pos, claimed)
+    except (ChunkDamageError, LogFormatError) as err:
         raise LogFormatError(f"{name}: {err}") from err
-    except LogFormatError as err:
-        raise LogFormatError(f"{name}: {err}") from err
-    if len(buf) != claimed:
-        raise LogFormatError(
-            f"{name}: a chunk decompresses to {'more' if len(buf) > claimed else len(buf)} "
-            f"bytes, not the {claimed} it claims: the file is corrupted"
-        )
-    data = bytes(buf)
-    del buf
-    return data
+    return bytes(buf)
 
 
 _RECORD_HEAD = struct.Struct("<BQ")
