@@ -141,3 +141,23 @@ def test_zeros_and_foreign_opcodes_are_damage_at_once() -> None:
     with pytest.raises(ChunkDamageError, match="opcode 0x80"):
         chunk_records(dataclasses.replace(zeros, data=private))
     assert breakup_chunk(dataclasses.replace(zeros, data=private), validate_crc=True) == []
+
+
+@pytest.mark.parametrize("compression", [CompressionType.LZ4, CompressionType.ZSTD])
+def test_large_valid_chunk_reads_in_checked_pieces(compression: CompressionType) -> None:
+    """A chunk above the one-piece size goes through the piecewise, head-checked path and gives
+    the records mcap gives (messages straddle the 1 MiB pieces)."""
+    rng = random.Random(5)
+    buf = io.BytesIO()
+    w = Writer(buf, chunk_size=1 << 30, compression=compression)
+    w.start()
+    sid = w.register_schema("s", "jsonschema", b"{}")
+    cid = w.register_channel("/t", "json", sid)
+    for i in range(40_000):
+        w.add_message(cid, log_time=i, data=rng.randbytes(rng.randrange(200)), publish_time=i)
+    w.finish()
+    buf.seek(0)
+    chunk = next(r for r in StreamReader(buf, emit_chunks=True).records if isinstance(r, Chunk))
+    assert chunk.uncompressed_size > 4 << 20
+    plain = dataclasses.replace(chunk, compression="", data=_decompress_bounded(chunk, "x"))
+    assert chunk_records(plain) == breakup_chunk(chunk, validate_crc=True)

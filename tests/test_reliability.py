@@ -177,7 +177,12 @@ def test_campaign_hostile_checks_catch_failures(logs: dict[str, Path], tmp_path:
     assert dc._csv_outputs_checked(hostile, case) == ("ok", "")  # neutralised by tdoa
     assert sorted(os.listdir(case / "none")) == []
     base = logs["toa"].read_bytes()
-    for recipe in ("zstd-zeros-honest", "lz4-claims-3.25GB", "zstd-more-than-claimed"):
+    for recipe in (
+        "zstd-zeros-honest",
+        "lz4-claims-3.25GB",
+        "zstd-more-than-claimed",
+        "lz4-zero-chunk-48MB",
+    ):
         data = dc.build_bomb(recipe, base)
         assert data.startswith(b"\x89MCAP0\r\n") and len(data) < len(base) + 50_000, recipe
 
