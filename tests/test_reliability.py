@@ -177,14 +177,11 @@ def test_campaign_hostile_checks_catch_failures(logs: dict[str, Path], tmp_path:
     assert dc._csv_outputs_checked(hostile, case) == ("ok", "")  # neutralised by tdoa
     assert sorted(os.listdir(case / "none")) == []
     base = logs["toa"].read_bytes()
-    for recipe in (
-        "zstd-zeros-honest",
-        "lz4-claims-3.25GB",
-        "zstd-more-than-claimed",
-        "lz4-zero-chunk-48MB",
-    ):
+    for recipe in ("zstd-zeros-honest", "lz4-claims-3.25GB", "zstd-more-than-claimed"):
         data = dc.build_bomb(recipe, base)
         assert data.startswith(b"\x89MCAP0\r\n") and len(data) < len(base) + 50_000, recipe
+    zeros = dc.build_bomb("lz4-zero-chunk-48MB", base)  # lz4 packs zeros ~255:1
+    assert zeros.startswith(b"\x89MCAP0\r\n") and len(zeros) < 48_000_000 // 200
 
 
 def test_data_section_crc_catches_metadata_damage(logs: dict[str, Path], tmp_path: Path) -> None:
