@@ -444,6 +444,66 @@ def test_valid_records_followed_by_more_than_the_claim(tmp_path: Path, compressi
     assert f"decompresses to more bytes, not the {len(record)} it claims" in r.stderr, r.stderr
 
 
+@pytest.mark.parametrize("where", ["first record", "summary"])
+def test_summary_fast_path_never_lets_mcap_decompress_a_chunk(
+    tmp_path: Path, where: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`info`'s summary shortcut reads the first record and the summary with mcap's reader: a
+    chunk there (CRC-valid summary) was decompressed by mcap without our limits (800 MB of zeros:
+    184 s, 826 MB). mcap's own chunk decompression must never run."""
+    import zlib
+
+    import mcap.stream_reader
+    import zstandard
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Chunk, DataEnd, Header, Statistics
+
+    calls: list[int] = []
+
+    def refuse(*_: Any, **__: Any) -> Any:  # errors are caught: the call is recorded
+        calls.append(1)
+        raise ValueError("mcap decompressed a chunk")
+
+    monkeypatch.setattr(mcap.stream_reader, "breakup_chunk", refuse)
+    n = 8_000_000
+    chunk = Chunk(
+        compression="zstd",
+        data=zstandard.ZstdCompressor().compress(bytes(n)),
+        message_start_time=0,
+        message_end_time=0,
+        uncompressed_crc=0,
+        uncompressed_size=n,
+    )
+    data, summary = RecordBuilder(), RecordBuilder()
+    if where == "summary":
+        Header(profile="", library="test").write(data)
+        chunk.write(summary)
+    else:
+        chunk.write(data)
+    DataEnd(data_section_crc=0).write(data)
+    Statistics(
+        message_count=0,
+        schema_count=0,
+        channel_count=0,
+        attachment_count=0,
+        metadata_count=0,
+        chunk_count=0,
+        message_start_time=0,
+        message_end_time=0,
+        channel_message_counts={},
+    ).write(summary)
+    magic = b"\x89MCAP0\r\n"
+    head = magic + data.end()
+    tail = summary.end() + bytes([0x02]) + (20).to_bytes(8, "little")
+    tail += len(head).to_bytes(8, "little") + bytes(8)
+    path = tmp_path / "sum.mcap"
+    path.write_bytes(head + tail + zlib.crc32(tail).to_bytes(4, "little") + magic)
+    r = cli("info", str(path))
+    assert r.exit_code == 1 and r.stderr.count("\n") == 1 and str(path) in r.stderr, r.stderr
+    assert "decompression bomb" in r.stderr, r.stderr
+    assert calls == []
+
+
 def test_message_padded_with_whitespace_in_lz4_is_refused_early(
     tmp_path: Path, lz4_counter: type[_CountingLz4], monkeypatch: pytest.MonkeyPatch
 ) -> None:

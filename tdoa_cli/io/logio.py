@@ -1396,9 +1396,11 @@ def read_summary(
             blob = f.read(end_crc - start)
             if zlib.crc32(blob) != crc:
                 return None
-            records = list(StreamReader(io.BytesIO(blob + tail[-12:]), skip_magic=True).records)
+            # emit_chunks: a chunk here is not decompressed by mcap (without our limits)
+            summary = StreamReader(io.BytesIO(blob + tail[-12:]), skip_magic=True, emit_chunks=True)
+            records = list(summary.records)
             f.seek(len(_MAGIC))
-            head = next(iter(StreamReader(f, skip_magic=True).records))
+            head = next(iter(StreamReader(f, skip_magic=True, emit_chunks=True).records))
             if not isinstance(head, Header):
                 return None
             stats = next((r for r in records if isinstance(r, Statistics)), None)
@@ -1407,7 +1409,7 @@ def read_summary(
             metadata: list[Metadata] = []
             for idx in (r for r in records if isinstance(r, MetadataIndex)):
                 f.seek(idx.offset)
-                rec = next(iter(StreamReader(f, skip_magic=True).records))
+                rec = next(iter(StreamReader(f, skip_magic=True, emit_chunks=True).records))
                 if not isinstance(rec, Metadata):
                     return None
                 metadata.append(rec)
