@@ -180,6 +180,8 @@ def test_campaign_hostile_checks_catch_failures(logs: dict[str, Path], tmp_path:
     for recipe in ("zstd-zeros-honest", "lz4-claims-3.25GB", "zstd-more-than-claimed"):
         data = dc.build_bomb(recipe, base)
         assert data.startswith(b"\x89MCAP0\r\n") and len(data) < len(base) + 50_000, recipe
+    zeros = dc.build_bomb("lz4-zero-chunk-48MB", base)  # lz4 packs zeros ~255:1
+    assert zeros.startswith(b"\x89MCAP0\r\n") and len(zeros) < 48_000_000 // 200
 
 
 def test_campaign_values_refuse_cells_that_are_not_numbers(
