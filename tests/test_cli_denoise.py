@@ -16,7 +16,7 @@ from conftest import toy_batch, toy_deployment
 from mcap.reader import make_reader
 
 from tdoa_cli.cli.main import main
-from tdoa_cli.estimation.pipeline import BASELINE, PipelineConfig, make_chain, prepare, run_chain
+from tdoa_cli.estimation.pipeline import BASELINE, PipelineConfig, prepare, run_chain
 from tdoa_cli.io.logio import OutputLog
 from tdoa_cli.io.writelog import simulate_to_log, write_log
 from tdoa_cli.sim.simulator import Simulation, config_from_dict
@@ -177,12 +177,12 @@ def test_noise_free_windows_solve_to_the_truth(kind: str, solver: str) -> None:
     dep = replace(toy_deployment(8, seed=4), receiver_side="above")
     batch = toy_batch(dep, 30, 4, kind=kind, sigma_m=0.0)
     cfg = PipelineConfig(solver=solver)
-    for chain in (BASELINE, make_chain([("ages", {})])):
-        res = run_chain(batch, dep, chain, cfg, prepare(batch, dep, cfg))
-        if chain is BASELINE:
-            assert res.fixes.solved.all()
-            assert res.errors is not None
-            assert np.nanmax(res.errors["err_3d_m"]) < 1e-3
+    # the baseline only: a filter on noise-free values of a moving UAV lags (its fixes are not
+    # the truth), so an AGES run here checked nothing and took half the time
+    res = run_chain(batch, dep, BASELINE, cfg, prepare(batch, dep, cfg))
+    assert res.fixes.solved.all()
+    assert res.errors is not None
+    assert np.nanmax(res.errors["err_3d_m"]) < 1e-3
 
 
 def test_unsolvable_windows_are_results_exit_0(tmp_path: Path) -> None:
