@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
+from click.testing import CliRunner
 
+from tdoa_cli.cli.main import main
 from tdoa_cli.model.batch import Deployment, Origin, PrsConfig, WindowBatch
 from tdoa_cli.model.constants import C_MPS
 
@@ -123,3 +127,24 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         return -sum(1 for i in group if i.get_closest_marker("slow") is not None), -len(group)
 
     items[:] = [item for name in sorted(files, key=weight) for item in files[name]]
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Simulated TOA and RSTD logs (raw) and their denoised versions (with estimates)."""
+    d = tmp_path_factory.mktemp("logs")
+    out = {}
+    for kind in ("toa", "rstd"):
+        raw, den = d / f"{kind}.mcap", d / f"{kind}-d.mcap"
+        r = CliRunner().invoke(
+            main,
+            [
+                *("simulate", "--windows", "12", "-k", "4", "--gnbs", "6", "--kind", kind),
+                *("--seed", "3", "-o", str(raw)),
+            ],
+        )
+        assert r.exit_code == 0, r.stderr
+        r = CliRunner().invoke(main, ["denoise", str(raw), "--no-foxglove", "-o", str(den)])
+        assert r.exit_code == 0, r.stderr
+        out[kind], out[f"{kind}-d"] = raw, den
+    return out
