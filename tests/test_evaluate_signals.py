@@ -125,6 +125,25 @@ def _wait_ended(kids: dict[int, tuple[int, str]]) -> list[str]:
     return left
 
 
+def _signal_and_wait(
+    proc: subprocess.Popen[bytes], sig: signal.Signals, group: bool, what: str
+) -> tuple[bytes, bytes]:
+    """Send ``sig`` to ``proc`` (its whole process group when ``group``); its stdout and stderr.
+
+    A command that does not stop within the hang guard is killed and the test fails.
+    """
+    if group:
+        os.killpg(proc.pid, sig)
+    else:
+        os.kill(proc.pid, sig)
+    try:
+        return proc.communicate(timeout=_HANG_GUARD_S)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail(f"{what} did not stop on {sig.name}")
+
+
 @pytest.mark.parametrize(
     ("sig", "group", "code", "line"),
     [
@@ -138,16 +157,7 @@ def test_signal_stops_evaluate_and_its_workers(
     tmp_path: Path, sig: signal.Signals, group: bool, code: int, line: str
 ) -> None:
     proc, kids = _start_study(tmp_path)
-    if group:
-        os.killpg(proc.pid, sig)
-    else:
-        os.kill(proc.pid, sig)
-    try:
-        out, err = proc.communicate(timeout=_HANG_GUARD_S)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.communicate()
-        pytest.fail(f"tdoa evaluate did not stop on {sig.name}")
+    out, err = _signal_and_wait(proc, sig, group, "tdoa evaluate")
     assert proc.returncode == code
     assert err.decode().splitlines() == [line]
     assert out == b""
@@ -168,16 +178,7 @@ def test_signal_stops_evaluate_on_a_local_dask_cluster(
 ) -> None:
     pytest.importorskip("distributed")
     proc, kids = _start_study(tmp_path, "--workers")
-    if group:
-        os.killpg(proc.pid, sig)
-    else:
-        os.kill(proc.pid, sig)
-    try:
-        out, err = proc.communicate(timeout=_HANG_GUARD_S)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.communicate()
-        pytest.fail(f"tdoa evaluate --workers 2 did not stop on {sig.name}")
+    out, err = _signal_and_wait(proc, sig, group, "tdoa evaluate --workers 2")
     assert proc.returncode == code
     assert err.decode().splitlines() == [line]  # no worker traceback, no Dask log
     assert out == b""
@@ -250,16 +251,7 @@ def test_signal_stops_many_logs_denoise_on_a_local_dask_cluster(
         time.sleep(_POLL_S)
     kids = _children(proc.pid)
     assert proc.poll() is None, "the run ended before the signal: the logs must be longer"
-    if group:
-        os.killpg(proc.pid, sig)
-    else:
-        os.kill(proc.pid, sig)
-    try:
-        out, err = proc.communicate(timeout=_HANG_GUARD_S)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.communicate()
-        pytest.fail(f"tdoa denoise --workers 2 did not stop on {sig.name}")
+    out, err = _signal_and_wait(proc, sig, group, "tdoa denoise --workers 2")
     assert proc.returncode == code
     assert err.decode().splitlines() == [line]
     assert out == b""
