@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -148,3 +151,52 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         assert r.exit_code == 0, r.stderr
         out[kind], out[f"{kind}-d"] = raw, den
     return out
+
+
+# The command with its commit held: at the Nth rename onto a target (os.replace, os.rename, or
+# the no-replace rename of tdoa_cli.io.textout) it says so on the file descriptor given first,
+# then waits for a line on stdin before going on. Later renames go on at once.
+_HOLD_AT_COMMIT = """
+import os, runpy, sys
+fd, nth = int(sys.argv[1]), int(sys.argv[2])
+calls = [0]
+def held(real):
+    def call(*args, **kwargs):
+        calls[0] += 1
+        if calls[0] == nth:
+            os.write(fd, b"commit\\n")
+            os.close(fd)
+            sys.stdin.readline()
+        return real(*args, **kwargs)
+    return call
+os.replace, os.rename = held(os.replace), held(os.rename)
+from tdoa_cli.io import textout
+if hasattr(textout, "rename_noreplace"):
+    textout.rename_noreplace = held(textout.rename_noreplace)
+sys.argv = ["tdoa", *sys.argv[3:]]
+runpy.run_module("tdoa_cli", run_name="__main__")
+"""
+
+
+def held_at_commit(args: list[str], cwd: Path, nth: int = 1) -> subprocess.Popen[bytes]:
+    """Start ``tdoa ARGS`` and return it once it waits at its ``nth`` commit rename.
+
+    Every rename that commits an output (``os.replace``, ``os.rename``, the no-clobber
+    ``textout.rename_noreplace``) is counted; at the ``nth`` the command says so on a pipe and
+    waits for a line on its stdin (``proc.communicate(b"go\\n")`` lets it go on). An
+    interruption sent meanwhile lands after the complete pass and before that rename.
+    """
+    r, w = os.pipe()
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _HOLD_AT_COMMIT, str(w), str(nth), *args],
+        cwd=cwd,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        pass_fds=(w,),
+    )
+    os.close(w)
+    with os.fdopen(r, "rb") as said:
+        line = said.readline()  # b"" if the command exited without reaching that commit
+    assert line == b"commit\n", proc.communicate()
+    return proc

@@ -23,6 +23,7 @@ from typing import Any
 
 import pytest
 from click.testing import CliRunner
+from conftest import held_at_commit
 
 from tdoa_cli.cli.main import main
 from tdoa_cli.errors import OutputError
@@ -71,47 +72,8 @@ def _reference_tables(log: Path, tmp_path: Path) -> dict[str, bytes]:
     return _tree(ref)
 
 
-# The command with its commit held: at the Nth rename onto a target (os.replace, os.rename, or
-# the no-replace rename of tdoa_cli.io.textout) it says so on the file descriptor given first,
-# then waits for a line on stdin before going on. Later renames go on at once.
-_HOLD = """
-import os, runpy, sys
-fd, nth = int(sys.argv[1]), int(sys.argv[2])
-calls = [0]
-def held(real):
-    def call(*args, **kwargs):
-        calls[0] += 1
-        if calls[0] == nth:
-            os.write(fd, b"commit\\n")
-            os.close(fd)
-            sys.stdin.readline()
-        return real(*args, **kwargs)
-    return call
-os.replace, os.rename = held(os.replace), held(os.rename)
-from tdoa_cli.io import textout
-if hasattr(textout, "rename_noreplace"):
-    textout.rename_noreplace = held(textout.rename_noreplace)
-sys.argv = ["tdoa", *sys.argv[3:]]
-runpy.run_module("tdoa_cli", run_name="__main__")
-"""
-
-
-def _held(args: list[str], cwd: Path, nth: int = 1) -> subprocess.Popen[bytes]:
-    """The command, returned once it waits at its ``nth`` commit rename."""
-    r, w = os.pipe()
-    proc = subprocess.Popen(
-        [sys.executable, "-c", _HOLD, str(w), str(nth), "-q", *args],
-        cwd=cwd,
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        pass_fds=(w,),
-    )
-    os.close(w)
-    with os.fdopen(r, "rb") as said:
-        line = said.readline()  # b"" if the command exited without reaching that commit
-    assert line == b"commit\n", proc.communicate()
-    return proc
+def _held_q(args: list[str], cwd: Path, nth: int = 1) -> subprocess.Popen[bytes]:
+    return held_at_commit(["-q", *args], cwd, nth)
 
 
 def _release(proc: subprocess.Popen[bytes]) -> tuple[int, str]:
@@ -132,7 +94,7 @@ def _kept(err: str, cwd: Path | None = None) -> list[Path]:
 def test_export_does_not_overwrite_a_file_created_during_the_run(
     logs: dict[str, Path], tmp_path: Path, name: str
 ) -> None:
-    proc = _held(["export", str(logs["a"]), "-o", name], tmp_path)
+    proc = _held_q(["export", str(logs["a"]), "-o", name], tmp_path)
     (tmp_path / name).write_text("precious\n")
     code, err = _release(proc)
     assert code == 1, err
@@ -158,7 +120,7 @@ def test_other_text_outputs_do_not_overwrite_a_file_created_during_the_run(
 ) -> None:
     if args[0] == "plot":
         pytest.importorskip("matplotlib")
-    proc = _held([str(logs["a"]) if a == "{log}" else a for a in args], tmp_path)
+    proc = _held_q([str(logs["a"]) if a == "{log}" else a for a in args], tmp_path)
     (tmp_path / name).write_text("precious\n")
     code, err = _release(proc)
     assert code == 1 and "not overwritten" in err and err.count("\n") == 1, err
@@ -170,7 +132,7 @@ def test_other_text_outputs_do_not_overwrite_a_file_created_during_the_run(
 def test_export_with_force_replaces_a_file_created_during_the_run(
     logs: dict[str, Path], tmp_path: Path
 ) -> None:
-    proc = _held(["export", str(logs["a"]), "-o", "out.csv", "--force"], tmp_path)
+    proc = _held_q(["export", str(logs["a"]), "-o", "out.csv", "--force"], tmp_path)
     (tmp_path / "out.csv").write_text("precious\n")
     code, err = _release(proc)
     assert code == 0, err
@@ -184,7 +146,7 @@ def test_two_concurrent_exports_to_one_file_exactly_one_wins(
 ) -> None:
     """Both pass the start-up check and wait at their commit; released together, the no-replace
     rename lets exactly one in; the other keeps its result and says so."""
-    procs = [_held(["export", str(logs[n]), "-o", "out.csv"], tmp_path) for n in ("a", "b")]
+    procs = [_held_q(["export", str(logs[n]), "-o", "out.csv"], tmp_path) for n in ("a", "b")]
     assert not (tmp_path / "out.csv").exists()
     for p in procs:
         assert p.stdin is not None
@@ -240,7 +202,7 @@ def test_evaluate_does_not_overwrite_a_file_created_during_the_study(
         "-k", "2", "-m", "ages", "--bootstrap", "20", "--jobs", "1", "--no-bounds",
         *(["--format", "csv", "--plot", name] if fmt == "plot" else ["--format", fmt, "-o", name]),
     ]  # fmt: skip
-    proc = _held(args, tmp_path)
+    proc = _held_q(args, tmp_path)
     (tmp_path / name).write_text("precious\n")
     code, err = _release(proc)
     assert code == 1, err
@@ -261,7 +223,7 @@ def test_tables_file_created_during_the_run_is_not_overwritten(
 ) -> None:
     """A truth.csv appears while the set is committed (held at its first rename): nothing of
     the set is put in place (no mixed folder), the three results are kept and named."""
-    proc = _held(["export", str(logs["a"]), "--format", "tables", "-o", "TT"], tmp_path)
+    proc = _held_q(["export", str(logs["a"]), "--format", "tables", "-o", "TT"], tmp_path)
     (tmp_path / "TT" / "truth.csv").write_text("precious\n")
     code, err = _release(proc)
     assert code == 1, err
@@ -287,7 +249,7 @@ def test_tables_with_force_stopped_between_renames_is_never_mixed(
     for k, v in old.items():
         (folder / k).write_bytes(v)
     args = ["export", str(logs["b"]), "--format", "tables", "-o", "TT", "--force"]
-    proc = _held(args, tmp_path, nth=2)
+    proc = _held_q(args, tmp_path, nth=2)
     proc.send_signal(signal.SIGTERM)
     code, err = _release(proc)
     assert code == 143 and err == "tdoa: terminated (SIGTERM)\n", (code, err)

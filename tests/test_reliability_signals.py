@@ -21,6 +21,7 @@ from typing import Any
 import click
 import pytest
 from click.testing import CliRunner
+from conftest import held_at_commit
 
 from tdoa_cli.cli.main import main
 
@@ -96,43 +97,6 @@ class _HalfFed:
         return self.proc.returncode, err
 
 
-# The command run with its atomic rename held: at the commit (os.replace/os.rename onto the target)
-# it says so on the file descriptor given first, then waits for a line on stdin before going on.
-_HOLD_AT_COMMIT = """
-import os, runpy, sys
-fd = int(sys.argv[1])
-def held(real):
-    def call(*args, **kwargs):
-        os.write(fd, b"commit\\n")
-        os.close(fd)
-        sys.stdin.readline()
-        return real(*args, **kwargs)
-    return call
-os.replace, os.rename = held(os.replace), held(os.rename)
-sys.argv = ["tdoa", *sys.argv[2:]]
-runpy.run_module("tdoa_cli", run_name="__main__")
-"""
-
-
-def _held_at_commit(args: list[str], cwd: Path) -> subprocess.Popen[bytes]:
-    """The command, returned once it has written its whole output and waits to commit it: an
-    interruption then lands after the complete pass and before the rename, never after it."""
-    r, w = os.pipe()
-    proc = subprocess.Popen(
-        [sys.executable, "-c", _HOLD_AT_COMMIT, str(w), *args],
-        cwd=cwd,
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        pass_fds=(w,),
-    )
-    os.close(w)
-    with os.fdopen(r, "rb") as said:
-        line = said.readline()  # b"" if the command exited without reaching its commit
-    assert line == b"commit\n", proc.communicate()
-    return proc
-
-
 def test_a_signal_as_the_temporary_is_created_leaves_nothing(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -167,7 +131,7 @@ def test_sigkill_leaves_no_output_and_the_input_intact(
     out = tmp_path / "out.mcap"
     old = b"previous output"
     if mode == "in-place":
-        proc = _held_at_commit(["denoise", "in.mcap"], tmp_path)
+        proc = held_at_commit(["denoise", "in.mcap"], tmp_path)
         proc.send_signal(signal.SIGKILL)
         proc.communicate()
         code = proc.returncode
@@ -214,7 +178,7 @@ def test_sigint_exits_130_and_removes_the_temporary_file(
         run.proc.send_signal(sig)
         code, err = run.finish()
     else:
-        proc = _held_at_commit(["denoise", "in.mcap"], tmp_path)
+        proc = held_at_commit(["denoise", "in.mcap"], tmp_path)
         proc.send_signal(sig)
         _, errb = proc.communicate()
         code, err = proc.returncode, errb.decode()
