@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import contextlib
 import logging
-from collections.abc import Callable, Iterator, Sequence
+import signal
+import threading
+from collections.abc import Callable, Collection, Iterator, Sequence
 from typing import Any, TypeVar
 
 from tdoa_cli import __version__
@@ -53,20 +55,19 @@ def _worker_version() -> str:
 
 
 @contextlib.contextmanager
-def _sigint_blocked() -> Iterator[None]:
-    """Block SIGINT in this thread while the local cluster starts its threads and workers.
+def spawn_with_signals_blocked(signals: Collection[int]) -> Iterator[None]:
+    """Block ``signals`` in this thread while worker processes (and threads) are started here.
 
-    A terminal sends Ctrl-C to the whole process group. The cluster's event-loop thread is
-    created here and inherits the block; the worker processes it spawns inherit it too (a
-    blocked mask survives ``fork`` and ``exec``), so Ctrl-C never reaches a worker: the parent
-    alone handles it and shuts the cluster down, and the user sees one line instead of a
-    traceback per worker. A Ctrl-C arriving during the start-up stays pending and is handled
-    as soon as the block is lifted, so it is never lost. SIGTERM and SIGHUP are not blocked:
-    they end a worker silently by their default action.
+    Threads created meanwhile and the processes they or this thread spawn inherit the block (a
+    blocked mask survives ``fork`` and ``exec``), so a signal a terminal sends to the whole
+    process group (Ctrl-C) never reaches a newborn worker before it is set up: the parent alone
+    handles it. A signal arriving meanwhile stays pending and is handled as soon as the block
+    is lifted, so it is never lost. multiprocessing starts its resource tracker with SIGINT and
+    SIGTERM blocked and then *unblocks* them in the calling thread (CPython 3.11,
+    ``multiprocessing/resource_tracker.py``); it is started here first, before the block, so it
+    is not started again under it. Only in the main thread of a POSIX system; elsewhere nothing
+    is blocked.
     """
-    import signal
-    import threading
-
     if not hasattr(signal, "pthread_sigmask") or (
         threading.current_thread() is not threading.main_thread()
     ):
@@ -74,11 +75,8 @@ def _sigint_blocked() -> Iterator[None]:
         return
     from multiprocessing import resource_tracker
 
-    # multiprocessing starts its resource tracker with SIGINT blocked and then *unblocks* it in
-    # the calling thread; started here first, before the block, it is not started again in the
-    # cluster's thread, whose inherited block therefore holds for the workers it spawns
     resource_tracker.ensure_running()
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, signals)
     try:
         yield
     finally:
@@ -96,8 +94,6 @@ def _temporaries_plugin() -> Any:
     (:func:`tdoa_cli.io.textout.remove_temporaries`).
     """
     import os
-    import signal
-    import threading
 
     from distributed import WorkerPlugin
 
@@ -163,7 +159,10 @@ def dask_client(scheduler: str | None, workers: int | None) -> Iterator[Any]:
                     option="scheduler",
                 )
         else:
-            with _sigint_blocked():
+            # Ctrl-C never reaches a worker (it would print a traceback each): the parent
+            # handles it and shuts the cluster down. SIGTERM and SIGHUP stay unblocked: they
+            # end a worker silently by their default action.
+            with spawn_with_signals_blocked({signal.SIGINT}):
                 cluster = stack.enter_context(
                     LocalCluster(
                         n_workers=workers,

@@ -67,7 +67,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tdoa_cli import __version__
-from tdoa_cli.analysis.cluster import dask_client
+from tdoa_cli.analysis.cluster import dask_client, spawn_with_signals_blocked
 from tdoa_cli.analysis.metrics import (
     NORMALISED_STATISTICS,
     bootstrap_index_blocks,
@@ -1175,24 +1175,10 @@ def _pool_results(
     )
     finished = False
     try:
-        blocking = hasattr(signal, "pthread_sigmask") and (
-            threading.current_thread() is threading.main_thread()
-        )
         # workers (and the pool's threads) inherit the block: a signal meant for the parent
-        # reaches its main thread, and a worker never sees Ctrl-C before it ignores it; a
-        # signal arriving meanwhile stays pending and is handled right after
-        if blocking:
-            # multiprocessing's resource tracker, started by the first spawn, would unblock
-            # SIGINT and SIGTERM in this thread; started now, before the block, it is not
-            from multiprocessing import resource_tracker
-
-            resource_tracker.ensure_running()
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, _POOL_STOP_SIGNALS) if blocking else None
-        try:
+        # reaches its main thread, and a worker never sees Ctrl-C before it ignores it
+        with spawn_with_signals_blocked(_POOL_STOP_SIGNALS):
             pending = {pool.submit(_run_deployment, cfg, d) for d in range(n_dep)}
-        finally:
-            if old is not None:
-                signal.pthread_sigmask(signal.SIG_SETMASK, old)
         while pending:
             done, pending = wait(pending, timeout=_POOL_WAIT_S, return_when=FIRST_COMPLETED)
             for fut in done:
