@@ -1,4 +1,6 @@
-"""Shared fixtures: small deployments and windows built in memory (no binaries committed)."""
+"""Shared fixtures and helpers: small deployments and windows built in memory (no binaries
+committed), small simulated logs (`logs`), and a command held at its commit rename
+(`held_at_commit`)."""
 
 from __future__ import annotations
 
