@@ -570,3 +570,41 @@ def test_multipath_bias_in_rstd_windows() -> None:
     ref = run(replace(cfg, multipath_bias_scale=0.0))
     assert np.array_equal(b.ref, ref.ref) and np.array_equal(b.tq_value, ref.tq_value)
     assert not np.array_equal(b.value_s, ref.value_s)
+
+
+@pytest.mark.parametrize(
+    ("n_windows", "hop", "chunk"), [(1, None, 4096), (7, 2, 3), (900, 1, 50), (1300, None, 4096)]
+)
+def test_a_complete_batch_pass_leaves_the_summary_of_the_summary_pass(
+    n_windows: int, hop: int | None, chunk: int
+) -> None:
+    """The summary a writer gets from its one pass equals, to the bit, the summary pass's."""
+    cfg = SimConfig(n_windows=n_windows, hop=hop, seed=n_windows)
+    alone = Simulation(cfg).summary()
+    sim = Simulation(cfg)
+    batches = sim.batches(chunk)
+    next(batches)
+    assert sim._summary is None  # not before the pass is complete
+    for _ in batches:
+        pass
+    assert sim._summary == alone and sim.summary() == alone
+
+
+def test_a_log_is_written_from_one_simulation_pass(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Any
+) -> None:
+    from tdoa_cli.io.writelog import simulate_to_log
+    from tdoa_cli.sim import simulator
+
+    drawn: list[int] = []
+    real = simulator._Generator.block
+
+    def counted(self: Any) -> Any:
+        drawn.append(self.next_index)
+        return real(self)
+
+    monkeypatch.setattr(simulator._Generator, "block", counted)
+    sim = Simulation(SimConfig(n_windows=1000, seed=2))  # 5000 occasions: three blocks
+    simulate_to_log(sim, str(tmp_path / "a.mcap"))
+    assert drawn == [0, 2048, 4096]
+    assert sim.summary()["n_occasions"] == 5000.0 and drawn == [0, 2048, 4096]

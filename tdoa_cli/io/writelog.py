@@ -134,9 +134,12 @@ def simulate_to_log(
     chunk_windows: int = 4096,
     progress: Callable[[int, int], None] | None = None,
 ) -> int:
-    """Write a simulated run as a ``tdoa`` log to ``target`` (path or ``-``), atomically."""
+    """Write a simulated run as a ``tdoa`` log to ``target`` (path or ``-``), atomically.
+
+    The ``tdoa.simulate`` record follows the data (as ``tdoa.contents`` does): its run summary
+    is a by-product of the one pass that writes the windows.
+    """
     with relaxed_gc(), OutputLog(target, force=force) as out:
-        out.metadata("tdoa.simulate", simulation_metadata(sim, scenario))
         dep = sim.deployment
         write_deployment(out, dep, sim.config.t0_ns)
         n = 0
@@ -145,6 +148,7 @@ def simulate_to_log(
             n += write_windows(out, dep, batch, tally)
             if progress is not None:
                 progress(n, sim.n_windows)
+        out.metadata("tdoa.simulate", simulation_metadata(sim, scenario))
         write_contents(out, tally, "tdoa simulate")
         out.commit()
     return n

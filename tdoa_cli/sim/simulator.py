@@ -657,7 +657,8 @@ class Simulation:
         """Yield the run's windows in time order, ``chunk_windows`` windows per batch.
 
         The last batch may be shorter. Memory is bounded by the chunk size; the arrays do not depend on it.
-        Each call starts a fresh, identical pass.
+        Each call starts a fresh, identical pass; the first pass run to its end also leaves
+        :meth:`summary` computed, so a log's writer simulates the run once, not twice.
         """
         if (
             isinstance(chunk_windows, bool)
@@ -669,14 +670,22 @@ class Simulation:
         hop, k = cfg.effective_hop, cfg.k
         gen = self._new_generator()
         cache: list[_Occasions] = []
+        total = cfg.n_occasions
+        # the summary comes with a complete pass (the blocks of :meth:`occasions`, in order)
+        acc = _RunSummary(cfg) if self._summary is None else None
         for w0 in range(0, cfg.n_windows, int(chunk_windows)):
             w1 = min(w0 + int(chunk_windows), cfg.n_windows)
             a, b = w0 * hop, (w1 - 1) * hop + k
             while not cache or cache[-1].start + len(cache[-1]) < b:
-                cache.append(gen.block())
+                blk = gen.block()
+                cache.append(blk)
+                if acc is not None:
+                    acc.add(blk if blk.start + len(blk) <= total else blk.slice(blk.start, total))
             cache = [c for c in cache if c.start + len(c) > a]
             occ = _Occasions.concat(cache).slice(a, b)
             yield self._assemble(occ, w0, w1)
+        if acc is not None and self._summary is None:
+            self._summary = acc.result(self.true_offset_s)
 
     def _assemble(self, occ: _Occasions, w0: int, w1: int) -> WindowBatch:
         cfg = self.config
@@ -727,7 +736,11 @@ class Simulation:
         return batch
 
     def summary(self) -> dict[str, float | str]:
-        """Run statistics for the log's metadata (one extra pass over the occasions, cached).
+        """Run statistics for the log's metadata (cached).
+
+        Computed by a full :meth:`batches` pass as a by-product, else by one extra pass over
+        the occasions; both see the same occasions in the same order, so the values are the
+        same to the bit.
 
         Keys: ``channel_model`` (the path-loss + LOS pair, :attr:`SimConfig.channel_model`),
         ``los_model`` (LOS model at this altitude), ``path_loss_model``, ``n_occasions``,
@@ -740,59 +753,77 @@ class Simulation:
         ``turn_start_radius_m``, ``turning_fraction`` (share of occasion steps
         flown in a turn-back manoeuvre), ``sync_offset_rms_s``.
         """
-        if self._summary is not None:
-            return dict(self._summary)
-        cfg = self.config
-        edges_sig = np.linspace(-4.0, 4.0, 8001)  # log10(sigma / m)
-        edges_snr = np.linspace(-100.0, 150.0, 25001)
-        h_sig = np.zeros(edges_sig.shape[0] - 1, dtype=np.int64)
-        h_snr = np.zeros(edges_snr.shape[0] - 1, dtype=np.int64)
-        n_links = 0
-        n_los = 0
-        sum_p = 0.0
-        sum_speed = 0.0
-        n_occ = 0
-        max_r = 0.0
-        n_turn = 0
-        sum_r = 0.0
-        sum_a2 = 0.0
-        n_a = 0
-        prev_vel: FloatArray | None = None
-        turn_step = math.radians(cfg.max_turn_rate_deg_s) * cfg.periodicity_s
-        prev_psi: float | None = None
-        for occ in self.occasions():
-            psi = np.arctan2(occ.vel_mps[:, 1], occ.vel_mps[:, 0])
-            if prev_psi is not None:
-                psi = np.concatenate([[prev_psi], psi])
-            dpsi = np.abs((np.diff(psi) + math.pi) % (2 * math.pi) - math.pi)
-            n_turn += int(np.sum(np.abs(dpsi - turn_step) < 1e-9))
-            prev_psi = float(psi[-1])
-            n_links += occ.los.size
-            n_los += int(occ.los.sum())
-            sum_p += float(occ.p_los.sum())
-            h_sig += np.histogram(np.clip(np.log10(occ.sigma_m), -4.0, 4.0), edges_sig)[0]
-            h_snr += np.histogram(np.clip(occ.snr_db, -100.0, 150.0), edges_snr)[0]
-            sum_speed += float(np.linalg.norm(occ.vel_mps, axis=1).sum())
-            n_occ += len(occ)
-            radius = np.hypot(occ.pos_m[:, 0], occ.pos_m[:, 1])
-            max_r = max(max_r, float(radius.max()))
-            sum_r += float(radius.sum())
-            vel = occ.vel_mps if prev_vel is None else np.concatenate([prev_vel, occ.vel_mps])
-            acc = np.diff(vel, axis=0) / cfg.periodicity_s
-            if cfg.flight == "uniform-disc":  # no acceleration across segment boundaries
-                idx = occ.start - (prev_vel is not None) + np.arange(1, vel.shape[0])
-                acc = acc[idx % cfg.k != 0]
-            sum_a2 += float(np.sum(acc**2))
-            n_a += acc.shape[0]
-            prev_vel = occ.vel_mps[-1:]
+        if self._summary is None:
+            acc = _RunSummary(self.config)
+            for occ in self.occasions():
+                acc.add(occ)
+            self._summary = acc.result(self.true_offset_s)
+        return dict(self._summary)
 
-        def hmedian(hist: IntArray, edges: FloatArray) -> float:
-            c = np.cumsum(hist)
-            i = int(np.searchsorted(c, c[-1] / 2.0))
-            return float(0.5 * (edges[i] + edges[i + 1]))
 
-        mean_speed = sum_speed / n_occ
-        self._summary = {
+def _hist_median(hist: IntArray, edges: FloatArray) -> float:
+    c = np.cumsum(hist)
+    i = int(np.searchsorted(c, c[-1] / 2.0))
+    return float(0.5 * (edges[i] + edges[i + 1]))
+
+
+class _RunSummary:
+    """The statistics of :meth:`Simulation.summary`, accumulated block by block in time order."""
+
+    def __init__(self, cfg: SimConfig) -> None:
+        self.cfg = cfg
+        self.edges_sig = np.linspace(-4.0, 4.0, 8001)  # log10(sigma / m)
+        self.edges_snr = np.linspace(-100.0, 150.0, 25001)
+        self.h_sig = np.zeros(self.edges_sig.shape[0] - 1, dtype=np.int64)
+        self.h_snr = np.zeros(self.edges_snr.shape[0] - 1, dtype=np.int64)
+        self.n_links = 0
+        self.n_los = 0
+        self.sum_p = 0.0
+        self.sum_speed = 0.0
+        self.n_occ = 0
+        self.max_r = 0.0
+        self.n_turn = 0
+        self.sum_r = 0.0
+        self.sum_a2 = 0.0
+        self.n_a = 0
+        self.prev_vel: FloatArray | None = None
+        self.turn_step = math.radians(cfg.max_turn_rate_deg_s) * cfg.periodicity_s
+        self.prev_psi: float | None = None
+
+    def add(self, occ: _Occasions) -> None:
+        """Count the next block of occasions (blocks must come in order, without gaps)."""
+        cfg = self.cfg
+        psi = np.arctan2(occ.vel_mps[:, 1], occ.vel_mps[:, 0])
+        if self.prev_psi is not None:
+            psi = np.concatenate([[self.prev_psi], psi])
+        dpsi = np.abs((np.diff(psi) + math.pi) % (2 * math.pi) - math.pi)
+        self.n_turn += int(np.sum(np.abs(dpsi - self.turn_step) < 1e-9))
+        self.prev_psi = float(psi[-1])
+        self.n_links += occ.los.size
+        self.n_los += int(occ.los.sum())
+        self.sum_p += float(occ.p_los.sum())
+        self.h_sig += np.histogram(np.clip(np.log10(occ.sigma_m), -4.0, 4.0), self.edges_sig)[0]
+        self.h_snr += np.histogram(np.clip(occ.snr_db, -100.0, 150.0), self.edges_snr)[0]
+        self.sum_speed += float(np.linalg.norm(occ.vel_mps, axis=1).sum())
+        self.n_occ += len(occ)
+        radius = np.hypot(occ.pos_m[:, 0], occ.pos_m[:, 1])
+        self.max_r = max(self.max_r, float(radius.max()))
+        self.sum_r += float(radius.sum())
+        prev_vel = self.prev_vel
+        vel = occ.vel_mps if prev_vel is None else np.concatenate([prev_vel, occ.vel_mps])
+        acc = np.diff(vel, axis=0) / cfg.periodicity_s
+        if cfg.flight == "uniform-disc":  # no acceleration across segment boundaries
+            idx = occ.start - (prev_vel is not None) + np.arange(1, vel.shape[0])
+            acc = acc[idx % cfg.k != 0]
+        self.sum_a2 += float(np.sum(acc**2))
+        self.n_a += acc.shape[0]
+        self.prev_vel = occ.vel_mps[-1:]
+
+    def result(self, true_offset_s: FloatArray) -> dict[str, float | str]:
+        """Return the summary of the blocks counted (all of the run's occasions)."""
+        cfg, n_occ, n_links = self.cfg, self.n_occ, self.n_links
+        mean_speed = self.sum_speed / n_occ
+        return {
             "channel_model": cfg.channel_model,
             "los_model": channel.los_model_name(cfg.altitude_m, cfg.low_altitude_los),
             "path_loss_model": (
@@ -807,20 +838,19 @@ class Simulation:
             "n_occasions": float(n_occ),
             "n_windows": float(cfg.n_windows),
             "duration_s": float(n_occ * cfg.periodicity_s),
-            "los_fraction": n_los / n_links,
-            "mean_los_probability": sum_p / n_links,
-            "median_sigma_d_m": 10.0 ** hmedian(h_sig, edges_sig),
-            "median_snr_db": hmedian(h_snr, edges_snr),
+            "los_fraction": self.n_los / n_links,
+            "mean_los_probability": self.sum_p / n_links,
+            "median_sigma_d_m": 10.0 ** _hist_median(self.h_sig, self.edges_sig),
+            "median_snr_db": _hist_median(self.h_snr, self.edges_snr),
             "mean_speed_mps": mean_speed,
             "motion_per_occasion_m": mean_speed * cfg.periodicity_s,
-            "max_radius_m": max_r,
-            "mean_radius_m": sum_r / n_occ,
-            "accel_rms_mps2": math.sqrt(sum_a2 / max(n_a, 1)),
-            "turning_fraction": n_turn / max(n_occ - 1, 1),
+            "max_radius_m": self.max_r,
+            "mean_radius_m": self.sum_r / n_occ,
+            "accel_rms_mps2": math.sqrt(self.sum_a2 / max(self.n_a, 1)),
+            "turning_fraction": self.n_turn / max(n_occ - 1, 1),
             "turn_start_radius_m": _turn_start_radius_m(cfg) if cfg.speed_mps > 0 else math.inf,
-            "sync_offset_rms_s": float(np.sqrt(np.mean(self.true_offset_s**2))),
+            "sync_offset_rms_s": float(np.sqrt(np.mean(true_offset_s**2))),
         }
-        return dict(self._summary)
 
 
 def simulate(config: SimConfig | None = None, /, **options: Any) -> Simulation:
