@@ -231,23 +231,43 @@ def _load_scipy_blas() -> bool:
     return True
 
 
-def start_library_threads() -> None:
-    """Start numpy's and scipy's BLAS thread pools with the stop signals blocked.
+#: the variables OpenBLAS takes its thread count from, the first one set wins
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")
 
-    Their OpenBLAS builds start a thread pool each when loaded; the pool threads inherit the
-    block, so a signal is always delivered to the main thread. Without this, a Ctrl-C or SIGTERM
-    could land on a pool thread while the main thread waits in a blocking read of a pipe
-    (``tdoa denoise -``), and the command would not stop until more input came. scipy's library
-    is loaded without importing scipy (:func:`_load_scipy_blas`), or, where it is not found,
-    by importing ``scipy.special``.
+
+def blas_threads_chosen() -> str | None:
+    """Return the OpenBLAS thread count the environment asks for (None: the library's default)."""
+    for name in BLAS_THREAD_VARIABLES:
+        if os.environ.get(name, "").strip():
+            return os.environ[name].strip()
+    return None
+
+
+def start_library_threads() -> None:
+    """Make numpy's and scipy's BLAS single-threaded, or start their pools with the stops blocked.
+
+    tdoa's linear algebra is on small matrices (stacks of 3x3 to 13x13 systems), where a BLAS
+    thread pool only costs: each OpenBLAS pool spins up at load, about 0.06 s of CPU per
+    command start, and competes with the ``--jobs`` and Dask worker processes for the cores.
+    So, unless the environment chooses a count (:data:`BLAS_THREAD_VARIABLES`), a command sets
+    ``OPENBLAS_NUM_THREADS=1`` before numpy loads; its worker processes inherit it.
+
+    With more than one thread, their OpenBLAS builds start a thread pool each when loaded; the
+    pool threads inherit the block of the stop signals set here, so a signal is always
+    delivered to the main thread. Without this, a Ctrl-C or SIGTERM could land on a pool thread
+    while the main thread waits in a blocking read of a pipe (``tdoa denoise -``), and the
+    command would not stop until more input came. scipy's library is loaded without importing
+    scipy (:func:`_load_scipy_blas`), or, where it is not found, by importing ``scipy.special``.
     """
+    if "numpy" not in sys.modules and blas_threads_chosen() is None:
+        os.environ["OPENBLAS_NUM_THREADS"] = "1"
     if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
         return
     old = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
     try:
         import numpy  # noqa: F401
 
-        if not _load_scipy_blas():
+        if blas_threads_chosen() != "1" and not _load_scipy_blas():
             import scipy.special  # noqa: F401  (scipy's own OpenBLAS)
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, old)
