@@ -608,3 +608,37 @@ def test_a_log_is_written_from_one_simulation_pass(
     simulate_to_log(sim, str(tmp_path / "a.mcap"))
     assert drawn == [0, 2048, 4096]
     assert sim.summary()["n_occasions"] == 5000.0 and drawn == [0, 2048, 4096]
+
+
+def test_first_order_loop_has_the_bits_of_scipy_lfilter() -> None:
+    """The simulator's AR(1) loop (used instead of importing scipy.signal in short runs)."""
+    from scipy.signal import lfilter
+
+    from tdoa_cli.sim.simulator import _first_order_loop
+
+    rng = np.random.default_rng(20261218)
+    for trial in range(120):
+        m, c = int(rng.integers(1, 1500)), int(rng.integers(0, 20))
+        rho = float(rng.random()) if trial % 5 else float(np.exp(-10.0 * rng.random()))
+        b0 = math.sqrt(1.0 - rho * rho) * float(5.0 * rng.random())
+        if c == 0:
+            x, zi = rng.standard_normal(m), np.array([rho * float(rng.standard_normal())])
+            ref = lfilter([b0], [1.0, -rho], x, zi=zi)[0]
+        else:
+            x, zi = rng.standard_normal((m, c)), (rho * rng.standard_normal(c))[None, :]
+            ref = lfilter([b0], [1.0, -rho], x, axis=0, zi=zi)[0]
+        got = _first_order_loop(b0, rho, x, zi)
+        assert got.shape == ref.shape and got.view(np.int64).tolist() == ref.view(np.int64).tolist()
+
+
+def test_a_short_simulation_does_not_import_scipy_signal() -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\nfrom tdoa_cli.sim.simulator import Simulation, SimConfig\n"
+        "for b in Simulation(SimConfig(n_windows=300, seed=1)).batches(): pass\n"
+        "print('scipy.signal' in sys.modules)"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert r.stdout.strip() == "False"

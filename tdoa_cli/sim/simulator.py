@@ -20,12 +20,13 @@ depend on ``chunk_windows`` and a shorter run is a prefix of a longer one with t
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Iterator
 from dataclasses import MISSING, dataclass, fields, replace
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from tdoa_cli.errors import ConfigError
 from tdoa_cli.model import lpp
@@ -52,19 +53,58 @@ __all__ = [
 ]
 
 
-def _lfilter(
-    b: list[float], a: list[float], x: FloatArray, **kwargs: Any
-) -> tuple[FloatArray, FloatArray]:
-    """Return :func:`scipy.signal.lfilter` ``(y, zf)``, importing ``scipy.signal`` on first use.
+#: element steps of :func:`_first_order_loop` a process runs before it imports ``scipy.signal``
+#: (about 0.3 s of loop against the import's 1 s; the two give the same bits)
+LOOP_BUDGET_STEPS = 2_000_000
+#: element steps this process ran through the loop so far
+_LOOP_STEPS = [0]
 
-    The import costs about a second (``scipy.signal`` loads ``scipy.stats``, ``scipy.interpolate``
-    and rewrites hundreds of docstrings); a process that only configures studies (the parent of
-    ``tdoa evaluate``'s worker processes) never simulates and so never pays it.
+
+def _lfilter(b0: float, rho: float, x: FloatArray, zi: ArrayLike) -> FloatArray:
+    """Filter ``x`` along axis 0 with ``y[n] = rho y[n-1] + b0 x[n]``, the state ``zi`` given.
+
+    This is ``scipy.signal.lfilter([b0], [1, -rho], x, axis=0, zi=zi)[0]``. A process that
+    simulates little (a short ``tdoa simulate``, a test) runs it as the loop of
+    :func:`_first_order_loop`, which gives the same bits, instead of importing ``scipy.signal``,
+    which costs about a second of CPU (it loads ``scipy.stats``, ``scipy.interpolate`` and
+    rewrites hundreds of docstrings); past :data:`LOOP_BUDGET_STEPS` element steps, or once
+    ``scipy.signal`` is loaded anyway, it calls scipy. A process that only configures studies
+    (the parent of ``tdoa evaluate``'s worker processes) never simulates and pays neither.
     """
+    x = np.asarray(x, dtype=np.float64)
+    if "scipy.signal" not in sys.modules and _LOOP_STEPS[0] + x.size <= LOOP_BUDGET_STEPS:
+        _LOOP_STEPS[0] += x.size
+        return _first_order_loop(b0, rho, x, zi)
     from scipy.signal import lfilter as _scipy_lfilter
 
-    y, zf = _scipy_lfilter(b, a, x, **kwargs)
-    return np.asarray(y, dtype=np.float64), np.asarray(zf, dtype=np.float64)
+    y, _ = _scipy_lfilter([b0], [1.0, -rho], x, axis=0, zi=np.asarray(zi, dtype=np.float64))
+    return np.asarray(y, dtype=np.float64)
+
+
+def _first_order_loop(b0: float, rho: float, x: FloatArray, zi: ArrayLike) -> FloatArray:
+    """Return ``lfilter([b0], [1, -rho], x, axis=0, zi=zi)[0]`` computed as scipy does.
+
+    scipy's direct form II transposed of order one is ``y[n] = z + b0 x[n]``, ``z = 0 x[n] -
+    (-rho) y[n]``; in IEEE arithmetic the second is ``rho y[n]`` exactly (but for the sign of
+    an exact zero), so each column is that loop on Python floats (doubles, no fused
+    multiply-add), and the result has scipy's bits (``tests/test_simulate.py`` checks it
+    against scipy on random filters, states and shapes).
+    """
+    bx = b0 * x
+    if bx.ndim == 1:
+        cols = [bx.tolist()]
+        state = [float(np.asarray(zi, dtype=np.float64).reshape(-1)[0])]
+    else:
+        cols = bx.reshape(bx.shape[0], -1).T.tolist()
+        state = np.asarray(zi, dtype=np.float64).reshape(-1).tolist()
+    for col, z0 in zip(cols, state, strict=True):
+        z = z0
+        for n, v in enumerate(col):
+            z = z + v
+            col[n] = z
+            z = rho * z
+    y = np.array(cols, dtype=np.float64).T
+    return np.ascontiguousarray(y.reshape(bx.shape))
 
 
 def _ndtr(z: FloatArray) -> FloatArray:
@@ -354,7 +394,7 @@ class _Generator:
         cfg, dt = self.cfg, self.dt
         phi = math.exp(-dt / cfg.accel_time_constant_s)
         gain = cfg.accel_sigma_mps2 * math.sqrt(1.0 - phi * phi)
-        acc, _ = _lfilter([gain], [1.0, -phi], noise, axis=0, zi=(phi * acc0)[None, :])
+        acc = _lfilter(gain, phi, noise, (phi * acc0)[None, :])
         acc = np.asarray(acc, dtype=np.float64)
         acc = np.concatenate([acc0[None, :], acc[:-1]], axis=0)  # a_0 is the state
         acc = np.clip(acc, -cfg.max_accel_mps2, cfg.max_accel_mps2)
@@ -362,7 +402,7 @@ class _Generator:
         lo = self.v0 * max(1.0 - 3.0 * cfg.speed_jitter, 0.0)
         hi = self.v0 * (1.0 + 3.0 * cfg.speed_jitter)
         drive = acc[:, 0] * dt + lam * self.v0
-        sp, _ = _lfilter([1.0], [1.0, -(1.0 - lam)], drive, zi=[(1.0 - lam) * speed0])
+        sp = _lfilter(1.0, 1.0 - lam, drive, [(1.0 - lam) * speed0])
         sp = np.clip(np.concatenate([[speed0], np.asarray(sp)[:-1]]), lo, hi)
         nxt_speed = float(np.clip((1.0 - lam) * sp[-1] + lam * self.v0 + acc[-1, 0] * dt, lo, hi))
         nxt_acc = np.clip(phi * acc[-1] + gain * noise[-1], -cfg.max_accel_mps2, cfg.max_accel_mps2)
@@ -479,10 +519,7 @@ class _Generator:
         eps = rng.standard_normal((m, state.shape[0]))
         if rho == 0.0:
             return eps, eps[-1]
-        z, _ = _lfilter(
-            [math.sqrt(1.0 - rho * rho)], [1.0, -rho], eps, axis=0, zi=(rho * state)[None, :]
-        )
-        z = np.asarray(z, dtype=np.float64)
+        z = _lfilter(math.sqrt(1.0 - rho * rho), rho, eps, (rho * state)[None, :])
         return z, z[-1]
 
     def block(self) -> _Occasions:
