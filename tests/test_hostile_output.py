@@ -23,6 +23,8 @@ from typing import Any
 import pytest
 from click.testing import CliRunner
 from mcap.reader import make_reader
+from mcap.records import Channel, DataEnd
+from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
 from tdoa_cli.cli.main import main
@@ -59,13 +61,14 @@ def rewrite(
     estimate: Callable[[dict[str, Any]], Any] | None = None,
     metadata: Callable[[str, dict[str, str]], dict[str, str]] | None = None,
     extra: Callable[[Writer], None] | None = None,
+    chunk_size: int = 1024 * 1024,
 ) -> Path:
     """Copy ``src`` to ``dst`` through the plain mcap writer, changing each position estimate
     (``estimate(d)``: a dict, raw bytes, or None to drop it), each metadata record, and adding
     records at the end (``extra``)."""
     with open(src, "rb") as fi, open(dst, "wb") as fo:
         r = make_reader(fi)
-        w = Writer(fo)
+        w = Writer(fo, chunk_size=chunk_size)
         w.start()
         sch: dict[int, int] = {}
         chs: dict[int, int] = {}
@@ -344,8 +347,8 @@ def test_too_many_channels_for_the_output(est_log: Path, tmp_path: Path) -> None
 
     def extra(w: Writer) -> None:  # the input is valid: 65535 channels in all
         sid = w.register_schema("junk", "jsonschema", b"{}")
-        for i in range(65535 - n_in):
-            w.add_message(w.register_channel(f"/junk/{i}", "json", sid, {}), 1, b"{}", 1, 0)
+        for i in range(65535 - n_in):  # channels without messages are kept too (copied)
+            w.register_channel(f"/junk/{i}", "json", sid, {})
 
     big = rewrite(est_log, tmp_path / "many.mcap", extra=extra)
     out = tmp_path / "out.mcap"
@@ -354,6 +357,32 @@ def test_too_many_channels_for_the_output(est_log: Path, tmp_path: Path) -> None
     line = one_error_line(r.stderr, str(out))
     assert "65535 channels" in line and "16-bit" in line
     assert not out.exists() and not list(tmp_path.glob(".tdoa-*"))
+
+
+def test_a_channel_only_in_the_summary_is_kept(est_log: Path, tmp_path: Path) -> None:
+    """The mcap writer puts a channel registered after the last message in the summary only
+    (its chunk never gets a message): the annotated log keeps it, with its schema."""
+
+    def late(w: Writer) -> None:
+        w.register_channel("/late", "json", w.register_schema("late", "jsonschema", b"{}"), {})
+
+    src = rewrite(est_log, tmp_path / "late.mcap", extra=late, chunk_size=1)
+    where, section = [], "data"
+    with open(src, "rb") as fh:  # the precondition: /late is in the summary section only
+        for rec in StreamReader(fh).records:
+            if isinstance(rec, DataEnd):
+                section = "summary"
+            elif isinstance(rec, Channel) and rec.topic == "/late":
+                where.append(section)
+    assert where == ["summary"]
+    out = tmp_path / "out.mcap"
+    r = cli("denoise", str(src), "-f", "es", "--name", "z", "--no-foxglove", "-o", str(out))
+    assert r.exit_code == 0, r.stderr
+    with open(out, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert summary is not None
+    (ch,) = [c for c in summary.channels.values() if c.topic == "/late"]
+    assert summary.schemas[ch.schema_id].name == "late"
 
 
 def test_runtime_limit_on_a_named_input_names_the_file(

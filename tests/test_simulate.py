@@ -331,9 +331,14 @@ def test_los_fraction_with_spatial_correlation_and_low_altitude() -> None:
     s = sim.summary()
     assert s["los_model"] == "tr38901-umi-street-canyon"
     assert s["los_fraction"] == pytest.approx(s["mean_los_probability"], abs=0.03)
-    aerial = Simulation(replace(cfg, low_altitude_los="aerial")).summary()
+    # the two models on one flight: the probabilities need no long run (0.47 apart at 2000
+    # windows as at 20 000; the LOS fraction above does)
+    short = replace(cfg, n_windows=2000)
+    canyon = Simulation(short).summary()
+    aerial = Simulation(replace(short, low_altitude_los="aerial")).summary()
+    assert canyon["los_model"] == "tr38901-umi-street-canyon"
     assert aerial["los_model"] == "tr36777-umi-av"
-    assert aerial["mean_los_probability"] > s["mean_los_probability"] + 0.2
+    assert aerial["mean_los_probability"] > canyon["mean_los_probability"] + 0.2
 
 
 @pytest.mark.parametrize("noise_scale", [1.0, 2.0])

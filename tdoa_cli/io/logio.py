@@ -824,6 +824,7 @@ class InputLog:
         got_footer = False
         seen: Counter[type] = Counter()
         stats: Statistics | None = None
+        summary_only: list[Schema | Channel] = []
         channels = self.channels
         try:
             for record in self._unchunked(reader.records):
@@ -853,10 +854,15 @@ class InputLog:
                     if stats is not None:
                         self._check_statistics(stats, seen)
                     got_footer = True  # the reader goes on to check the closing magic
+                    # schemas and channels only the summary holds (a writer registers a channel
+                    # in the next chunk, so one with no message after it is in the summary only)
+                    yield from self._summary_only(summary_only)
                     continue
                 if not in_data:
                     if isinstance(record, Statistics):
                         stats = record
+                    elif isinstance(record, Schema | Channel):
+                        summary_only.append(record)
                     continue
                 seen[type(record)] += 1
                 if isinstance(record, Schema):
@@ -889,6 +895,22 @@ class InputLog:
             raise LogFormatError(f"{self.name}: {describe_damage(err)}") from err
         if not got_footer:
             raise LogFormatError(f"{self.name}: {self._truncated_at()}")
+
+    def _summary_only(self, records: list[Schema | Channel]) -> Iterator[Schema | Channel]:
+        """Yield the summary's schemas and channels that the data section did not define."""
+        for record in records:
+            if isinstance(record, Schema):
+                if record.id not in self.schemas:
+                    self.schemas[record.id] = record
+                    yield record
+            elif record.id not in self.channels:
+                if record.schema_id != 0 and record.schema_id not in self.schemas:
+                    raise LogFormatError(
+                        f"{self.name}: channel {record.topic!r} refers to schema "
+                        f"{record.schema_id}, which the file does not define"
+                    )
+                self.channels[record.id] = record
+                yield record
 
     def _truncated_at(self) -> str:
         end = self._size if self._size is not None else self.bytes_read
