@@ -1,6 +1,6 @@
 """Why the tracker and smoother are far above their posterior CRB at 20 m (issue 16).
 
-``python benchmarks/experiments/low_altitude_bound.py [--scenario S] [--runs 1000] [--seed 0]
+``python benchmarks/experiments/low_altitude_bound.py [--scenario S] [--speed-kmh V] [--runs 1000] [--seed 0]
 [--deployments N] [--variant V ...] [OPT=VALUE ...]`` (OPT: a :class:`SimConfig` field given to
 every deployment's simulation, as ``tdoa evaluate --sim OPT=VALUE`` would)
 
@@ -38,7 +38,7 @@ from tdoa_cli.estimation.solve import height_limits
 from tdoa_cli.sim.simulator import Simulation
 
 FloatArray = Any
-VARIANTS = ("default", "gate off", "oracle lin", "no proj", "iekf", "2nd", "qz")
+VARIANTS = ("default", "gate off", "oracle lin", "no proj", "iekf", "2nd", "qz3", "qz4")
 
 
 class _Probe(track.Tracker):
@@ -66,9 +66,9 @@ class _Probe(track.Tracker):
 
     def _fq_of(self, dt: float) -> Any:
         kt, ft, qs, pi = super()._fq_of(dt)
-        if self.mode == "qz":  # vertical white-acceleration PSD (3 m/s^2)^2 * 1 s, all slots
+        if self.mode.startswith("qz"):  # vertical PSD (a_z)^2 * 1 s, a_z = 3 or 4 m/s^2
             f = np.ones(6)
-            f[[2, 5]] = np.sqrt(9.0 / self.cfg.accel_psd_m2ps3)
+            f[[2, 5]] = float(self.mode[2:]) / track.MULTIROTOR_ACCEL_MPS2
             qs = qs * f[None, :, None] * f[None, None, :]
         return kt, ft, qs, pi
 
@@ -145,7 +145,25 @@ def _flight(cfg: study.StudyConfig, sc: study.Scenario, index: int) -> dict[str,
     sv = bounds.peb_vertical_m(position_bounds(took, dep, tprep).snapshot)
     z = took.truth_pos_m[:, -1, 2]
     local = (z - lo > study.LOCAL_BOUND_SIGMAS * sv) & (hi - z > study.LOCAL_BOUND_SIGMAS * sv)
-    return {"dep": dep, "fl": fl, "prep": prep, "used": used, "local": local, "sv": sv, "pc": pc}
+    # windows whose latest instance is flown in a turn-back: the simulator turns at exactly
+    # max_turn_rate_deg_s (the heading step into the latest instance at that rate)
+    v2 = took.truth_vel_mps[:, -2:]
+    hd = np.arctan2(v2[:, :, 1], v2[:, :, 0])
+    rate = (
+        np.abs(np.angle(np.exp(1j * (hd[:, 1] - hd[:, 0]))))
+        / np.diff(took.t_s[:, -2:], axis=1)[:, 0]
+    )
+    turn = np.abs(rate - np.radians(sim.config.max_turn_rate_deg_s)) < 1e-6
+    return {
+        "dep": dep,
+        "fl": fl,
+        "prep": prep,
+        "used": used,
+        "local": local,
+        "sv": sv,
+        "pc": pc,
+        "turn": turn,
+    }
 
 
 def _run(f: dict[str, Any], variant: str, smooth: bool) -> dict[str, Any]:
@@ -197,13 +215,22 @@ def main() -> None:
     ap.add_argument("--deployments", type=int, default=None, help="only the first N")
     ap.add_argument("--variant", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     ap.add_argument("--no-smooth", action="store_true")
+    ap.add_argument("--speed-kmh", type=float, default=None, help="the scenario's at another speed")
     ap.add_argument("opts", nargs="*")
     a = ap.parse_args()
-    sim_opts = {}
+    sim_opts: dict[str, object] = {}
     for o in a.opts:
         key, val = o.split("=", 1)
         sim_opts[key] = val
+        for conv in (int, float):
+            try:
+                sim_opts[key] = conv(val)
+                break
+            except ValueError:
+                pass
     sc = next(s for s in study.paper_scenarios() if s.name == a.scenario)
+    if a.speed_kmh is not None:
+        sc = study.Scenario(f"{sc.altitude_m:g}m-{a.speed_kmh:g}kmh", sc.altitude_m, a.speed_kmh)
     cfg = study.StudyConfig(
         scenarios=(sc,), ks=(5,), runs=a.runs, seed=a.seed, sim_options=sim_opts
     )
@@ -227,7 +254,7 @@ def main() -> None:
         nlos_share.append(float(np.mean(~los[ok])))
     le, ne = np.concatenate(los_e), np.concatenate(nlos_e)
     print(
-        f"{a.scenario}, {n_dep} flights of {len(flights[0]['fl'])} windows (stride "
+        f"{sc.name}, {n_dep} flights of {len(flights[0]['fl'])} windows (stride "
         f"{cfg.effective_stride}), sim {sim_opts or 'defaults'}: links NLOS "
         f"{100 * ne.size / (ne.size + le.size):.1f} % (per flight {min(nlos_share):.2f}-"
         f"{max(nlos_share):.2f}); error at the truth LOS mean {le.mean():+.3f} m, e^2/var "
@@ -237,6 +264,7 @@ def main() -> None:
     local = np.concatenate([f["local"] for f in flights])
     z = np.concatenate([f["fl"].truth_pos_m[f["used"], -1, 2] for f in flights])
     sv = np.concatenate([f["sv"] for f in flights])
+    turn = np.concatenate([f["turn"] for f in flights])
     dep_of = np.concatenate([np.full(f["used"].size, i) for i, f in enumerate(flights)])
     print(
         f"  local windows {local.sum()} / {local.size}; snapshot vertical PEB median "
@@ -275,12 +303,14 @@ def main() -> None:
                 f"divergence {sum(x.reinit_divergence for x in c)})",
                 flush=True,
             )
+            print(
+                f"    turn-back windows {100 * np.mean(turn[local]):.0f} % of the local ones, "
+                f"{100 * e2[loc & turn].sum() / e2l.sum():.0f} % of e^2; ratio turns "
+                f"{_ratio(e, b, local & turn):.2f}, straight {_ratio(e, b, local & ~turn):.2f}"
+            )
             if variant == "default":
                 per = np.array(
-                    [
-                        e2[loc & (dep_of == i)].sum() / max(e2l.sum(), 1e-300)
-                        for i in range(n_dep)
-                    ]
+                    [e2[loc & (dep_of == i)].sum() / max(e2l.sum(), 1e-300) for i in range(n_dep)]
                 )
                 top = np.argsort(per)[::-1][:5]
                 ratios = []
