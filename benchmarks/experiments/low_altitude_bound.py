@@ -14,13 +14,23 @@ Variants (the tracker changed one thing at a time, on the same flights):
 * ``default``: the CV tracker as ``evaluate`` runs it;
 * ``gate off``: no innovation gating;
 * ``oracle lin``: the measurement model linearised at the true position (the bound's);
-* ``no proj``: no projection of the height onto the receiver side's bound.
+* ``no proj``: no projection of the height onto the receiver side's bound;
+* ``iekf``: the update iterated (Gauss-Newton on each instance's MAP, relinearised at the iterate;
+  Bell & Cathey 1993);
+* ``2nd``: the predicted range with its second-order term over the prior, ``tr(P_perp) / 2r``;
+* ``qz3``, ``qz4``: the vertical white-acceleration PSD ``(a_z)^2 * 1 s`` with ``a_z`` = 3 or
+  4 m/s^2 (PX4's ``MPC_ACC_DOWN_MAX``, ``MPC_ACC_UP_MAX``) instead of the horizontal one, in the
+  tracker and in its bound.
 
-Printed per variant: the ratio for track and smooth, the mean NEES, the share of the squared
-error that is vertical, the ratio over the local windows and over the others; the windows
-carrying the squared error (top 1 %, 5 %), their deployments, heights and vertical errors; the
-measurement errors at the truth (LOS and NLOS links: mean, ``e^2 / var``), the gate decisions
-(rejected links, their NLOS share and normalised error at the truth) and the (re)starts.
+``--speed-kmh V`` flies the scenario's altitude at another speed (with ``max_turn_rate_deg_s=R``:
+turn-backs inside or beyond the tracker's motion model).
+
+Printed: the measurement errors at the truth (LOS and NLOS links: share, mean, ``e^2 / var``),
+the local windows and the vertical snapshot PEB; per variant, for track and smooth: the ratio,
+RMSE, mean error, RMS bound, mean and median NEES, the vertical share of the squared error, the
+share carried by the top 1 % and 5 % of windows, the gated measurements, the (re)starts, the
+ratio over the turn-back windows and the others; for ``default`` also the flights with the
+most squared error and the worst windows (error, bound, vertical PEB, NEES, gated links).
 """
 
 from __future__ import annotations
