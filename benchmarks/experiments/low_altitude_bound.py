@@ -271,6 +271,9 @@ def main() -> None:
         f"{np.concatenate(los_q).mean():.3f}; NLOS mean {ne.mean():+.3f} m, e^2/var "
         f"{np.concatenate(nlos_q).mean():.3f}"
     )
+    nlos_all = float(
+        np.mean([np.mean(~f["fl"].truth_los[f["used"]].astype(bool)) for f in flights])
+    )
     local = np.concatenate([f["local"] for f in flights])
     z = np.concatenate([f["fl"].truth_pos_m[f["used"], -1, 2] for f in flights])
     sv = np.concatenate([f["sv"] for f in flights])
@@ -341,8 +344,25 @@ def main() -> None:
                         f"    window dep {i} #{wi}: err ({e[j, 0]:+.2f}, {e[j, 1]:+.2f}, "
                         f"{e[j, 2]:+.2f}) m, PCRB {b[j]:.2f} m, snapshot vertical PEB "
                         f"{sv[j]:.1f} m, NEES {nees[j]:.1f}, rejected links in its window "
-                        f"{int(r['rejected'][wi].sum())} / {int(r['seen'][wi].sum())}"
+                        f"{int(r['rejected'][wi].sum())} / {int(r['seen'][wi].sum())}, NLOS "
+                        f"{100 * np.mean(~flights[i]['fl'].truth_los[wi].astype(bool)):.0f} %"
                     )
+                # the NLOS share of the links over the flights' first excursion windows
+                worst = np.flatnonzero(loc)[np.argsort(e2l)[::-1][: max(1, e2l.size // 100)]]
+                share = [
+                    np.mean(
+                        ~flights[dep_of[j]]["fl"]
+                        .truth_los[
+                            flights[dep_of[j]]["used"][j - np.flatnonzero(dep_of == dep_of[j])[0]]
+                        ]
+                        .astype(bool)
+                    )
+                    for j in worst
+                ]
+                print(
+                    f"    NLOS share of the links in the top 1 % windows {100 * np.mean(share):.0f} %"
+                    f" (all study windows: {100 * nlos_all:.0f} %)"
+                )
 
 
 if __name__ == "__main__":
