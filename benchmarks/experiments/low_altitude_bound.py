@@ -1,8 +1,9 @@
 """Why the tracker and smoother are far above their posterior CRB at 20 m (issue 16).
 
-``python benchmarks/experiments/low_altitude_bound.py [--scenario S] [--speed-kmh V] [--runs 1000] [--seed 0]
-[--deployments N] [--variant V ...] [OPT=VALUE ...]`` (OPT: a :class:`SimConfig` field given to
-every deployment's simulation, as ``tdoa evaluate --sim OPT=VALUE`` would)
+``python benchmarks/experiments/low_altitude_bound.py [--scenario S] [--speed-kmh V]
+[--runs 1000] [--seed 0] [--deployments N] [--variant V ...] [--trace FLIGHT] [OPT=VALUE ...]``
+(OPT: a :class:`SimConfig` field given to every deployment's simulation; ``--trace FLIGHT``:
+every window of that one flight with the default tracker, instead of the summary)
 
 The flights are those of ``tdoa evaluate -k 5 -m track -m smooth --runs RUNS --seed SEED`` (the
 study's deployments, flight length and stride, :func:`tdoa_cli.analysis.study.sim_config`); the
@@ -216,6 +217,25 @@ def _ratio(e: FloatArray, b: FloatArray, m: FloatArray) -> float:
     return float(np.sqrt(np.sum(e[m] ** 2) / m.sum() / np.mean(b[m] ** 2)))
 
 
+def _trace(f: dict[str, Any]) -> None:
+    """Print every window of one flight: truth, error, bound, vertical PEB, NEES, NIS, gating."""
+    fl, dep, pc = f["fl"], f["dep"], f["pc"]
+    every = dict(f, used=np.arange(len(fl)))
+    r = _run(every, "default", False)
+    sv = bounds.peb_vertical_m(position_bounds(fl, dep, f["prep"]).snapshot)
+    for w in range(len(fl)):
+        e, p = r["e"][w], fl.truth_pos_m[w, -1]
+        nis = r["nis"][w]
+        nis_s = f"{np.nanmean(nis):5.2f}" if np.isfinite(nis).any() else "  nan"
+        print(
+            f"window {w:4d} truth ({p[0]:+7.1f}, {p[1]:+7.1f}) m err ({e[0]:+6.2f}, {e[1]:+6.2f}, "
+            f"{e[2]:+6.2f}) m PCRB {r['pcrb'][w]:.2f} m vertical PEB {sv[w]:5.1f} m NEES "
+            f"{r['nees'][w]:9.1f} mean nu^2/S {nis_s} gated {int(r['rejected'][w].sum()):3d}/"
+            f"{int(r['seen'][w].sum())}{' study' if w % (f['used'][1] - f['used'][0]) == 0 else ''}"
+        )
+    del pc
+
+
 def main() -> None:
     """Run the experiment and print its figures."""
     ap = argparse.ArgumentParser(description=__doc__)
@@ -226,6 +246,12 @@ def main() -> None:
     ap.add_argument("--variant", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     ap.add_argument("--no-smooth", action="store_true")
     ap.add_argument("--speed-kmh", type=float, default=None, help="the scenario's at another speed")
+    ap.add_argument(
+        "--trace",
+        type=int,
+        default=None,
+        help="print every window of this flight (default tracker)",
+    )
     ap.add_argument("opts", nargs="*")
     a = ap.parse_args()
     sim_opts: dict[str, object] = {}
@@ -246,6 +272,9 @@ def main() -> None:
     )
     cfg = replace(cfg, pipeline=PipelineConfig())
     n_dep = cfg.effective_deployments if a.deployments is None else a.deployments
+    if a.trace is not None:
+        _trace(_flight(cfg, sc, a.trace))
+        return
     flights = [_flight(cfg, sc, i) for i in range(n_dep)]
     # measurements at the truth (TOA: range minus the true distance), latest instance of the
     # study windows and every instance of the flight
