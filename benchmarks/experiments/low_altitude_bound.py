@@ -219,7 +219,7 @@ def _ratio(e: FloatArray, b: FloatArray, m: FloatArray) -> float:
 
 def _trace(f: dict[str, Any]) -> None:
     """Print every window of one flight: truth, error, bound, vertical PEB, NEES, NIS, gating."""
-    fl, dep, pc = f["fl"], f["dep"], f["pc"]
+    fl, dep = f["fl"], f["dep"]
     every = dict(f, used=np.arange(len(fl)))
     r = _run(every, "default", False)
     sv = bounds.peb_vertical_m(position_bounds(fl, dep, f["prep"]).snapshot)
@@ -233,7 +233,6 @@ def _trace(f: dict[str, Any]) -> None:
             f"{r['nees'][w]:9.1f} mean nu^2/S {nis_s} gated {int(r['rejected'][w].sum()):3d}/"
             f"{int(r['seen'][w].sum())}{' study' if w % (f['used'][1] - f['used'][0]) == 0 else ''}"
         )
-    del pc
 
 
 def main() -> None:
