@@ -20,7 +20,7 @@ Conventions
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -82,6 +82,16 @@ RANGING_STAT_NAMES: tuple[str, ...] = (
 #: Upper bound on the number of elements of one bootstrap resampling block (``rows x n``):
 #: 2^21 int64 indices are 16 MiB, plus two gathered float64 blocks of the same size.
 _BOOT_BLOCK_ELEMENTS = 1 << 21
+
+#: Longest run (windows) for which :func:`_runs_to_indices` fills the index matrix phase by
+#: phase; longer runs use one broadcast sum (measured faster above about 4, docs/benchmarks.md).
+_PHASE_FILL_MAX_RUN = 4
+
+#: :func:`normalised_errors` takes a chain compared with itself (the same values) to have
+#: every replicate ratio exactly 1 when all values lie in ``[_SELF_MIN, _SELF_MAX]``: then no
+#: resampled mean, RMS or percentile can be 0, overflow or underflow, and ``x / x == 1`` in
+#: IEEE arithmetic.
+_SELF_MIN, _SELF_MAX = 1e-100, 1e100
 
 
 # --------------------------------------------------------------------------------------------
@@ -290,9 +300,26 @@ def bootstrap_index_blocks(
         else:
             runs = -(-n // b)
             starts = rng.integers(0, n - b + 1, size=(r, runs), dtype=np.int64)
-            idx = starts[:, :, None] + np.arange(b, dtype=np.int64)[None, None, :]
-            yield np.ascontiguousarray(idx.reshape(r, runs * b)[:, :n])
+            yield _runs_to_indices(starts, n, b)
         done += r
+
+
+def _runs_to_indices(starts: NDArray[np.int64], n: int, b: int) -> NDArray[np.int64]:
+    """Join runs of ``b`` consecutive indices from ``starts`` ``[R, runs]`` into ``[R, n]``.
+
+    Row ``i`` is ``starts[i, 0], starts[i, 0] + 1, ..., starts[i, 1], ...`` cut to ``n``. For
+    short runs the matrix is filled one phase ``j`` of the run at a time (every ``b``-th
+    column is ``starts + j``), which is faster than the broadcast sum with a last axis of
+    length ``b``; the indices are the same either way.
+    """
+    r, runs = starts.shape
+    if b > _PHASE_FILL_MAX_RUN:
+        idx = starts[:, :, None] + np.arange(b, dtype=np.int64)[None, None, :]
+        return np.ascontiguousarray(idx.reshape(r, runs * b)[:, :n])
+    out = np.empty((r, n), dtype=np.int64)
+    for j in range(b):
+        np.add(starts[:, : len(range(j, n, b))], j, out=out[:, j::b])
+    return out
 
 
 def block_length_politis_white(x: ArrayLike) -> int:
@@ -313,11 +340,16 @@ def block_length_politis_white(x: ArrayLike) -> int:
     if n < 8:
         return 1
     d = v - np.mean(v)
-    r0 = float(np.dot(d, d)) / n
+    r0 = float(np.add.reduce(d * d)) / n
     if not r0 > 0:
         return 1
     max_lag = min(n - 1, int(np.ceil(min(3.0 * np.sqrt(n), n / 3.0))) * 2 + 10)
-    acov = np.array([float(np.dot(d[: n - k], d[k:])) / n for k in range(max_lag + 1)])
+    # numpy's own (pairwise) sums, not BLAS dot: BLAS splits a long dot product over its
+    # threads, which costs more than the product here and makes the sum's rounding depend on
+    # the number of cores (docs/benchmarks.md)
+    acov = np.array(
+        [float(np.add.reduce(d[: n - k] * d[k:])) / n for k in range(max_lag + 1)]
+    )
     rho = acov / r0
     kn = max(5, int(np.ceil(np.sqrt(np.log10(n)))))
     crit = 2.0 * np.sqrt(np.log10(n) / n)
@@ -380,6 +412,11 @@ def normalised_error(
         :func:`block_length_politis_white` of the ratio's influence series ``chain_i - ratio * base_i``
         (the linearisation of a ratio of means), in window order.
 
+    Returns
+    -------
+    NormalisedError
+        The ratio, its interval and how it was computed.
+
     Notes
     -----
     Paired bootstrap: each replicate draws ``n`` window indices with replacement and applies the
@@ -388,12 +425,73 @@ def normalised_error(
     ``[0.5, 0.5]``). The interval bounds are the ``(1-ci)/2`` and ``(1+ci)/2`` percentiles
     (linear method) of the replicate ratios (Efron's percentile method). Replicates whose
     baseline statistic is 0 are undefined and left out. Fully vectorised; the resampling
-    matrix is processed in blocks of at most 2^21 elements.
+    matrix is processed in blocks of at most 2^21 elements. Several statistics of the same
+    pair of chains: :func:`normalised_errors` (one set of draws for all).
     """
-    if statistic not in NORMALISED_STATISTICS:
-        raise ConfigError(
-            f"statistic must be one of {', '.join(NORMALISED_STATISTICS)}, got {statistic!r}"
-        )
+    (out,) = normalised_errors(
+        chain_err,
+        base_err,
+        statistics=(statistic,),
+        n_boot=n_boot,
+        ci=ci,
+        seed=seed,
+        block_windows=block_windows,
+    )
+    return out
+
+
+def normalised_errors(
+    chain_err: ArrayLike,
+    base_err: ArrayLike,
+    *,
+    statistics: Sequence[str] = ("mean",),
+    n_boot: int = 2000,
+    ci: float = 0.95,
+    seed: int | None = 0,
+    block_windows: int | str = 1,
+) -> tuple[NormalisedError, ...]:
+    """Compute :func:`normalised_error` for several statistics from one set of bootstrap draws.
+
+    Parameters
+    ----------
+    chain_err, base_err : array_like
+        As in :func:`normalised_error`.
+    statistics : sequence of str
+        Statistics of :data:`NORMALISED_STATISTICS`; ``"mean-of-ratios"`` only alone (it drops
+        other windows). One result per statistic, in this order.
+    n_boot, ci, seed, block_windows : int, float, int or None, int or str
+        As in :func:`normalised_error`; ``"auto"`` gives every statistic the block length of
+        the influence series of the ratio of means.
+
+    Returns
+    -------
+    tuple of NormalisedError
+        Each result is the one :func:`normalised_error` gives for that statistic with the same
+        arguments, bit for bit: the draws depend only on ``(seed, n, n_boot, block)``, so one
+        draw serves every statistic.
+
+    Notes
+    -----
+    Computed once per row block of the resampling matrix: the gathered errors of both chains;
+    the means and RMS from them (numpy's row sums, in the same order as before); the medians
+    by one selection (``numpy.partition`` at the lower middle, the next order statistic as the
+    minimum of the upper part) instead of ``numpy.percentile``'s two-point partition, the two
+    order statistics then interpolated by ``numpy.percentile`` itself, so the value is the
+    same. A chain compared with itself (``chain_err`` equal to ``base_err`` value for value,
+    every value in ``[1e-100, 1e100]``) has every replicate ratio exactly 1: it is not
+    resampled (``docs/metrics.md``).
+    """
+    stats = tuple(statistics)
+    if not stats:
+        raise ConfigError("statistics must name at least one statistic")
+    for statistic in stats:
+        if statistic not in NORMALISED_STATISTICS:
+            raise ConfigError(
+                f"statistic must be one of {', '.join(NORMALISED_STATISTICS)}, "
+                f"got {statistic!r}"
+            )
+    if "mean-of-ratios" in stats and len(stats) > 1:
+        raise ConfigError("statistic 'mean-of-ratios' cannot be computed with other statistics")
     if isinstance(n_boot, bool) or not isinstance(n_boot, int | np.integer) or n_boot < 0:
         raise ConfigError(f"n_boot must be an integer >= 0, got {n_boot!r}")
     n_boot = int(n_boot)
@@ -405,7 +503,8 @@ def normalised_error(
             "chain_err and base_err must be error magnitudes >= 0 (e.g. err_h_m, err_3d_m), "
             "got negative values"
         )
-    if statistic == "mean-of-ratios":
+    of_ratios = stats == ("mean-of-ratios",)
+    if of_ratios:
         pos = b > 0
         dropped += int(np.count_nonzero(~pos))
         c, b = c[pos], b[pos]
@@ -426,46 +525,113 @@ def normalised_error(
             if n_boot == 0
             else f"paired bootstrap, percentile, n_boot={n_boot}, ci={float(ci):g}"
         )
-        return NormalisedError(nan, nan, nan, 0, statistic, method, dropped)
+        return tuple(NormalisedError(nan, nan, nan, 0, s, method, dropped) for s in stats)
 
-    if statistic == "mean-of-ratios":
-        r = c / b
-        ratio = float(np.mean(r))
+    r = c / b if of_ratios else c
+    if of_ratios:
+        ratios = [float(np.mean(r))]
     else:
-        ratio = float(_safe_div(_stat_rows(c, statistic), _stat_rows(b, statistic)))
+        ratios = [float(_safe_div(_stat_rows(c, s), _stat_rows(b, s))) for s in stats]
     if auto:
         mean_ratio = float(_safe_div(np.asarray(np.mean(c)), np.asarray(np.mean(b))))
-        infl = (
-            r
-            if statistic == "mean-of-ratios"
-            else c - (mean_ratio if np.isfinite(mean_ratio) else 0.0) * b
-        )
+        infl = r if of_ratios else c - (mean_ratio if np.isfinite(mean_ratio) else 0.0) * b
         blk = block_length_politis_white(infl)
     else:
         blk = max(1, min(int(block_windows), n))
     kind = "paired bootstrap" if blk == 1 else f"paired moving-block bootstrap, block={blk}"
     method = f"{kind}, percentile, n_boot={n_boot}, ci={float(ci):g}"
     if n_boot == 0:
-        return NormalisedError(
-            ratio, nan, nan, n, statistic, "no interval (n_boot=0)", dropped, blk
+        return tuple(
+            NormalisedError(ratio, nan, nan, n, s, "no interval (n_boot=0)", dropped, blk)
+            for ratio, s in zip(ratios, stats, strict=True)
         )
 
+    if _all_ones(c, b, n):
+        reps_all = [np.ones(n_boot) for _ in stats]
+    else:
+        reps_all = _replicates(c, b, r, stats, n_boot, blk, seed, of_ratios)
+    alpha = 1.0 - float(ci)
+    out = []
+    for ratio, s, all_reps in zip(ratios, stats, reps_all, strict=True):
+        reps = all_reps[np.isfinite(all_reps)]
+        if reps.size == 0:
+            out.append(NormalisedError(ratio, nan, nan, n, s, method, dropped, blk))
+            continue
+        lo, hi = np.percentile(reps, [100.0 * alpha / 2.0, 100.0 * (1.0 - alpha / 2.0)])
+        out.append(NormalisedError(ratio, float(lo), float(hi), n, s, method, dropped, blk))
+    return tuple(out)
+
+
+def _all_ones(c: FloatArray, b: FloatArray, n: int) -> bool:
+    """Tell whether every replicate ratio is exactly 1: the chain is the baseline itself.
+
+    The same values, all in ``[_SELF_MIN, _SELF_MAX]``: a replicate's statistic (a mean, RMS or
+    percentile of at most ``n`` resampled values) is then the same finite, non-zero number for
+    both chains, and their quotient is 1 in IEEE arithmetic.
+    """
+    return (
+        n < (1 << 40)
+        and bool(np.array_equal(c, b))
+        and float(np.min(c)) >= _SELF_MIN
+        and float(np.max(c)) <= _SELF_MAX
+    )
+
+
+#: Order in which :func:`_replicates` computes the statistics of one gathered block: the
+#: sums first (they depend on the order of the values), the median last (it partitions the
+#: gathered values in place).
+_STAT_ORDER = {"mean": 0, "rmse": 1, "p90": 2, "median": 3, "mean-of-ratios": 0}
+
+
+def _replicates(
+    c: FloatArray,
+    b: FloatArray,
+    r: FloatArray,
+    stats: tuple[str, ...],
+    n_boot: int,
+    blk: int,
+    seed: int | None,
+    of_ratios: bool,
+) -> list[FloatArray]:
+    """Return the bootstrap replicate ratios ``[n_boot]`` of each statistic (same draws)."""
+    n = int(c.size)
     rng = np.random.default_rng(seed)
-    reps = np.empty(n_boot)
+    reps = [np.empty(n_boot) for _ in stats]
+    order = sorted(range(len(stats)), key=lambda i: _STAT_ORDER[stats[i]])
     at = 0
     for idx in bootstrap_index_blocks(rng, n, n_boot, blk):
-        if statistic == "mean-of-ratios":
-            rep = _stat_rows(r[idx], statistic)
-        else:
-            rep = _safe_div(_stat_rows(c[idx], statistic), _stat_rows(b[idx], statistic))
-        reps[at : at + rep.size] = rep
-        at += rep.size
-    reps = reps[np.isfinite(reps)]
-    if reps.size == 0:
-        return NormalisedError(ratio, nan, nan, n, statistic, method, dropped, blk)
-    alpha = 1.0 - float(ci)
-    lo, hi = np.percentile(reps, [100.0 * alpha / 2.0, 100.0 * (1.0 - alpha / 2.0)])
-    return NormalisedError(ratio, float(lo), float(hi), n, statistic, method, dropped, blk)
+        if of_ratios:
+            rep = _stat_rows(r[idx], "mean-of-ratios")
+            reps[0][at : at + rep.size] = rep
+            at += rep.size
+            continue
+        xc, xb = c[idx], b[idx]
+        for i in order:
+            s = stats[i]
+            if s == "median":
+                rep = _safe_div(_median_rows_inplace(xc), _median_rows_inplace(xb))
+            else:
+                rep = _safe_div(_stat_rows(xc, s), _stat_rows(xb, s))
+            reps[i][at : at + rep.size] = rep
+        at += idx.shape[0]
+    return reps
+
+
+def _median_rows_inplace(x: FloatArray) -> FloatArray:
+    """Return ``numpy.percentile(x, 50, axis=-1)`` of finite ``x`` ``[R, n]``, bit for bit.
+
+    ``x`` is partitioned in place at the lower middle ``k = (n - 1) // 2``; the order statistic
+    ``k + 1`` is the minimum of the part above it. ``numpy.percentile`` of the pair, at the same
+    interpolation weight (0.5 for even ``n``, 0 for odd), gives the median from those two
+    values exactly as it would from the whole row.
+    """
+    n = x.shape[-1]
+    if n < 2:
+        return np.asarray(np.percentile(x, 50.0, axis=-1), dtype=np.float64)
+    k = (n - 1) // 2
+    x.partition(k, axis=-1)
+    pair = np.stack([x[:, k], x[:, k + 1 :].min(axis=-1)], axis=-1)
+    return np.asarray(np.percentile(pair, 50.0 if n % 2 == 0 else 0.0, axis=-1), dtype=np.float64)
 
 
 def delta_vs_baseline(chain_err: ArrayLike, base_err: ArrayLike) -> dict[str, float]:

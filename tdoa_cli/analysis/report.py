@@ -28,7 +28,7 @@ from tdoa_cli.analysis.metrics import (
     STAT_NAMES,
     delta_vs_baseline,
     horizontal_accuracy,
-    normalised_error,
+    normalised_errors,
     summary_stats,
 )
 from tdoa_cli.errors import ConfigError, LogFormatError, TdoaError
@@ -842,7 +842,16 @@ def chain_rows(
                 ba_e.append(y)
             ce, be = np.concatenate(ch_e), np.concatenate(ba_e)
             if np.isfinite(ce).any() and np.isfinite(be).any():
-                ne = normalised_error(ce, be, n_boot=n_boot, seed=seed, block_windows=block_windows)
+                # the mean's interval and the median's from the same draws (one pass; the
+                # median takes the mean's block length, "auto" computes it once)
+                ne, nm = normalised_errors(
+                    ce,
+                    be,
+                    statistics=("mean", "median"),
+                    n_boot=n_boot,
+                    seed=seed,
+                    block_windows=block_windows,
+                )
                 row["norm_err_mean"], row["norm_err_ci_low"], row["norm_err_ci_high"] = (
                     ne.ratio,
                     ne.ci_low,
@@ -850,14 +859,6 @@ def chain_rows(
                 )
                 row["norm_err_windows"] = ne.n
                 row["boot_block_windows"] = ne.block_windows
-                nm = normalised_error(
-                    ce,
-                    be,
-                    statistic="median",
-                    n_boot=n_boot,
-                    seed=seed,
-                    block_windows=ne.block_windows,
-                )
                 row["norm_err_median"] = nm.ratio
                 row["norm_err_median_ci_low"] = nm.ci_low
                 row["norm_err_median_ci_high"] = nm.ci_high
