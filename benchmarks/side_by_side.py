@@ -12,6 +12,10 @@ revision's folder comes first on ``sys.path`` by accident. Every figure is a chi
 figures). The machine is shared: the figures are printed with the load average before and
 after, and the ratios (old / new, new / floor, per repeat and of the medians) are the result.
 Prints one JSON line after each repeat (the figures so far; the last line is the result).
+
+``--report-only``: ``tdoa report`` alone, both revisions on the *same* annotated log (the new
+revision's ``tdoa denoise`` of INPUT, made once and not timed, or INPUT itself with
+``--annotated``): per repeat old report, new report; the result is their CPU and wall ratio.
 """
 
 from __future__ import annotations
@@ -60,6 +64,48 @@ def _ratios(d_old: Any, d_new: Any, floor: Any, p_old: Any, p_new: Any) -> dict[
     }
 
 
+def _report_only(
+    a: argparse.Namespace, work: Path, tdoa: list[str], env_old: Any, env_new: Any
+) -> None:
+    """Old and new ``tdoa report`` on one annotated log, ``a.repeat`` times (see the top)."""
+    log = Path(a.input)
+    if not a.annotated:
+        log = work / "den-report.mcap"
+        cmd = [*tdoa, "denoise", a.input, "-o", str(log), "--force"]
+        check(run_child(cmd, env=env_new, cwd=work), "denoise (untimed)")
+    r: dict[str, Any] = {"old": a.old, "mode": "report-only", "log": str(log)}
+    r["load_before"] = os.getloadavg()
+    figs: dict[str, list[dict[str, float]]] = {"report_old": [], "report_new": []}
+    per_repeat: list[dict[str, float]] = []
+    for rep in range(a.repeat):
+        for side, env in (("old", env_old), ("new", env_new)):
+            cmd = [*tdoa, "report", str(log), "--format", "json"]
+            cmd += ["-o", str(work / f"report-{side}.json"), "--force"]
+            res = check(run_child(cmd, env=env, cwd=work), f"report {side}")
+            figs[f"report_{side}"].append(_fig(res))
+        o, n = figs["report_old"][-1], figs["report_new"][-1]
+        per_repeat.append(
+            {
+                "report_old_over_new_cpu": o["cpu_s"] / n["cpu_s"],
+                "report_old_over_new_wall": o["wall_s"] / n["wall_s"],
+            }
+        )
+        med = {k: _median(v) for k, v in figs.items()}
+        out_r = dict(r)
+        out_r.update(med)
+        out_r["repeats_done"] = rep + 1
+        out_r["per_repeat"] = per_repeat
+        out_r["all"] = figs
+        out_r["load_after"] = os.getloadavg()
+        out_r["report_old_over_new_cpu"] = (
+            med["report_old"]["cpu_s"] / med["report_new"]["cpu_s"]
+        )
+        out_r["report_old_over_new_wall"] = (
+            med["report_old"]["wall_s"] / med["report_new"]["wall_s"]
+        )
+        emit(out_r)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("input")
@@ -67,6 +113,10 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--work", default=str(WORK / "side"))
     ap.add_argument("--windows", type=int, default=0, help="windows of INPUT (for windows/s)")
+    ap.add_argument("--report-only", action="store_true", help="time tdoa report alone")
+    ap.add_argument(
+        "--annotated", action="store_true", help="INPUT is already annotated (--report-only)"
+    )
     a = ap.parse_args()
     work = Path(a.work).resolve()
     a.input = str(Path(a.input).resolve())
@@ -75,6 +125,9 @@ def main() -> None:
     env_old = {**os.environ, "PYTHONPATH": str(old_root)}
     env_new = {**os.environ, "PYTHONPATH": str(REPO)}
     tdoa = [sys.executable, "-m", "tdoa_cli", "-q"]
+    if a.report_only:
+        _report_only(a, work, tdoa, env_old, env_new)
+        return
     r: dict[str, Any] = {"old": a.old, "load_before": os.getloadavg()}
     names = ("denoise_old", "denoise_new", "report_old", "report_new")
     figs: dict[str, list[dict[str, float]]] = {k: [] for k in names}
