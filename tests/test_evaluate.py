@@ -104,6 +104,47 @@ def test_paired_runs_match_the_pipeline_on_the_same_windows(small_result):
             np.testing.assert_allclose(got, base.errors["err_3d_m"], rtol=0, atol=1e-9)
 
 
+def test_window_length_groups_depend_on_each_k_alone():
+    """Short window lengths share a call on windows cut to SHORT_CUT_K instances, the others a
+    call on every simulated instance; the call of a k does not depend on the other ks."""
+    cut = ev.SHORT_CUT_K
+    assert ev.window_length_groups(tuple(range(2, 16)), 15) == [
+        (cut, list(range(2, cut + 1))),
+        (15, list(range(cut + 1, 16))),
+    ]
+    assert ev.window_length_groups((2, 3), 15) == [(cut, [2, 3])]
+    assert ev.window_length_groups((9, 20), 20) == [(20, [9, 20])]
+    for ks in ((2, 3, 12), (3, 5), (3, 14, 15)):
+        groups = ev.window_length_groups(ks, 15)
+        assert sorted(k for _, g in groups for k in g) == list(ks)
+        assert all(max(g) <= c and (c == cut) == (max(g) <= cut) for c, g in groups)
+
+
+def test_runs_of_both_window_length_groups_match_the_pipeline():
+    """K = 3 (the short call, cut windows) and K = 11 (the full call) give the fixes of the
+    pipeline on the windows cut to k, for a snapshot chain, the window estimator and the bounds'
+    windows (sub-nanometre: only the summation order may differ)."""
+    cfg = small_config(
+        ks=(3, 11),
+        methods=(ev.parse_method("savgol"), ev.parse_method("window-ls")),
+        runs=6,
+        deployments=1,
+        n_boot=0,
+    )
+    assert [c for c, _ in ev.window_length_groups(cfg.ks, cfg.sim_k)] == [ev.SHORT_CUT_K, 15]
+    res = ev.run_study(cfg)
+    pc = PipelineConfig()
+    sim = Simulation(ev.sim_config(cfg, SC30, 0))
+    full = next(iter(sim.batches(sim.n_windows)))
+    full = full.take(np.arange(0, len(full), cfg.effective_stride))
+    for k in cfg.ks:
+        bk = ev.last_instances(full, k)
+        for meth in (*cfg.methods, ev.Method(BASELINE)):
+            want = run_chain(bk, sim.deployment, meth.chain, pc).errors["err_3d_m"]
+            got = res.errors[(SC30.name, meth.id, k)]
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-9, err_msg=f"{meth.id} k={k}")
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["toa", "rstd"])
 def test_masking_leading_instances_equals_cutting_them(kind):

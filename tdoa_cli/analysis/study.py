@@ -897,13 +897,38 @@ def _same_deployment(a: Deployment, b: Deployment) -> bool:
     return all(eq(getattr(a, f.name), getattr(b, f.name)) for f in fields(a))
 
 
+#: Window lengths up to this many instances run on windows cut to it (one pipeline call), the
+#: longer ones on the simulated windows (a second call); see :func:`window_length_groups`.
+SHORT_CUT_K: int = 7
+
+
+def window_length_groups(ks: Sequence[int], sim_k: int) -> list[tuple[int, list[int]]]:
+    """Return the pipeline calls of a deployment: ``(instances kept, window lengths)`` each.
+
+    Window lengths up to :data:`SHORT_CUT_K` share one call on windows cut to their last
+    :data:`SHORT_CUT_K` instances, the others one call on all ``sim_k`` simulated instances; in
+    each call a length ``k`` masks the leading instances it does not use
+    (:func:`mask_leading_instances`). Which call a ``k`` is in depends on ``k`` alone, not on the
+    other lengths listed. Two calls instead of one: 23 % fewer instance slots for the default
+    2..15 (162 instead of 210 per window and scenario), more calls cost more than they save
+    (each call has a fixed cost, mostly the solvers' last iterations on a few windows; measured
+    in ``docs/benchmarks.md``).
+    """
+    short = [k for k in ks if k <= SHORT_CUT_K]
+    rest = [k for k in ks if k > SHORT_CUT_K]
+    out = [(SHORT_CUT_K, short)] if short else []
+    return [*out, (sim_k, rest)] if rest else out
+
+
 def _run_deployment(cfg: StudyConfig, index: int) -> _DeploymentErrors:
     """Run deployment ``index`` of every scenario.
 
     Simulate each scenario's windows once (``K = sim_k``), and run the baseline, every method and
     the bounds on all of them at once: the windows of every scenario sharing the gNB layout (all,
-    unless the layout depended on the scenario) and every ``k`` (:func:`mask_leading_instances`)
-    form one batch per pipeline call, in chunks of at most :data:`CHUNK_WINDOWS` windows.
+    unless the layout depended on the scenario) and every ``k`` of a group of
+    :func:`window_length_groups` (cut to the group's instances, :func:`last_instances`, and
+    masked to ``k``, :func:`mask_leading_instances`) form one batch per pipeline call, in
+    chunks of at most :data:`CHUNK_WINDOWS` windows.
     """
     all_methods = _unique_methods(cfg.methods)
     method_pc = _method_pipelines(cfg, all_methods)
@@ -929,6 +954,7 @@ def _run_deployment(cfg: StudyConfig, index: int) -> _DeploymentErrors:
         for mid in ids:
             for k in cfg.ks:
                 err[(sc.name, mid, k)] = (np.full(m, np.nan), np.full(m, np.nan))
+    k_groups = window_length_groups(cfg.ks, cfg.sim_k)
     for g in groups:
         dep = sims[g[0]].deployment
         chunk = max(1, CHUNK_WINDOWS // (len(g) * len(cfg.ks)))
@@ -941,14 +967,17 @@ def _run_deployment(cfg: StudyConfig, index: int) -> _DeploymentErrors:
                     fl.append(p)
             took = [p.take(np.arange(0, len(p), stride)) for p in parts]
             n_c = len(took[0])
-            pieces = [(cfg.scenarios[i].name, k) for i in g for k in cfg.ks]
-            big = concat_batches([mask_leading_instances(t, k) for t in took for k in cfg.ks])
-            out = _run_batch(cfg, methods, method_pc, pc, big, dep)
-            for mid, (e3, eh) in out.items():
-                for j, (name, k) in enumerate(pieces):
-                    sl = slice(j * n_c, (j + 1) * n_c)
-                    err[(name, mid, k)][0][at : at + n_c] = e3[sl]
-                    err[(name, mid, k)][1][at : at + n_c] = eh[sl]
+            for cut, group in k_groups:
+                pieces = [(cfg.scenarios[i].name, k) for i in g for k in group]
+                big = concat_batches(
+                    [mask_leading_instances(last_instances(t, cut), k) for t in took for k in group]
+                )
+                out = _run_batch(cfg, methods, method_pc, pc, big, dep)
+                for mid, (e3, eh) in out.items():
+                    for j, (name, k) in enumerate(pieces):
+                        sl = slice(j * n_c, (j + 1) * n_c)
+                        err[(name, mid, k)][0][at : at + n_c] = e3[sl]
+                        err[(name, mid, k)][1][at : at + n_c] = eh[sl]
             at += n_c
         assert at == m
         for i, fl in zip(g, flights, strict=True):
