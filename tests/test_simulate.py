@@ -198,6 +198,39 @@ def test_deterministic_and_independent_of_chunking(kind: str) -> None:
     assert not np.array_equal(other.value_s, a.value_s)
 
 
+@pytest.mark.parametrize("kind", ["toa", "rstd"])
+@pytest.mark.parametrize(("hop", "every", "chunk"), [(None, 6, 60), (3, 4, 7), (2, 5, 300)])
+def test_every_nth_window_equals_taking_them_from_all(
+    kind: str, hop: int | None, every: int, chunk: int
+) -> None:
+    """batches(every=e) gives the windows 0, e, 2e, ... with the arrays of the full run (the
+    other occasions are drawn, not computed), back-to-back and overlapping windows, with the
+    multipath bias (the delay of the same channels) and blocks of several batches."""
+    cfg = SimConfig(
+        n_windows=1200, k=6, hop=hop, kind=kind, path_loss="tr36777", multipath_bias_scale=1.0
+    )
+    sim = Simulation(cfg)
+    full = run(cfg, 4096)
+    parts = list(sim.batches(chunk, every=every))
+    assert all(len(p) > 0 for p in parts) and len(parts) > 1
+    want = full.take(np.arange(0, cfg.n_windows, every))
+    got = _concat(parts)
+    assert got.window_id.tolist() == list(range(0, cfg.n_windows, every))
+    for name in ARRAY_FIELDS:
+        assert np.array_equal(getattr(got, name), getattr(want, name), equal_nan=True), name
+    with pytest.raises(ConfigError, match="every"):
+        next(sim.batches(10, every=0))
+
+
+def _concat(parts: list[WindowBatch]) -> WindowBatch:
+    kw = {}
+    for f in fields(parts[0]):
+        vals = [getattr(p, f.name) for p in parts]
+        if isinstance(vals[0], np.ndarray):
+            kw[f.name] = np.concatenate(vals, axis=0)
+    return replace(parts[0], **kw)
+
+
 def test_batches_shape_and_order() -> None:
     cfg = SimConfig(n_windows=10, k=4)
     parts = list(Simulation(cfg).batches(chunk_windows=3))

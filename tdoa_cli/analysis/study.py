@@ -958,14 +958,17 @@ def _run_deployment(cfg: StudyConfig, index: int) -> _DeploymentErrors:
     for g in groups:
         dep = sims[g[0]].deployment
         chunk = max(1, CHUNK_WINDOWS // (len(g) * len(cfg.ks)))
-        streams = [sims[i].batches(chunk_windows=chunk * stride) for i in g]
+        # the flight methods need every window; the others only the kept ones, which the
+        # simulator then yields alone (the same arrays, the unused occasions not computed)
+        every = 1 if flight_methods else stride
+        streams = [sims[i].batches(chunk_windows=chunk * stride, every=every) for i in g]
         at = 0
         flights: list[list[WindowBatch]] = [[] for _ in g]
         for parts in zip(*streams, strict=True):
             if flight_methods:
                 for fl, p in zip(flights, parts, strict=True):
                     fl.append(p)
-            took = [p.take(np.arange(0, len(p), stride)) for p in parts]
+            took = [p.take(np.arange(0, len(p), stride)) for p in parts] if every == 1 else parts
             n_c = len(took[0])
             for cut, group in k_groups:
                 pieces = [(cfg.scenarios[i].name, k) for i in g for k in group]

@@ -414,12 +414,15 @@ def draw_rician_gain_and_delay(
     spacing_hz: float = 15e3,
     with_delay: bool = True,
     uniforms: FloatArray | None = None,
+    rows: NDArray[np.bool_] | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """Draw as :func:`draw_rician_gain` plus the mean excess delay of the *same* channels.
 
     The delay is :func:`rician_mean_excess_delay_s`; the draws and gains are identical. With
     ``with_delay=False`` the delay is not computed and returned as zeros. ``uniforms``: see
-    :func:`draw_rician_paths`.
+    :func:`draw_rician_paths`. ``rows`` ``[shape[0]]``: compute gain and delay only for these
+    rows (every channel is still drawn, so ``rng`` advances as without it and the rows' values
+    are the same); the other rows get gain 1 and delay 0.
 
     Returns
     -------
@@ -439,6 +442,30 @@ def draw_rician_gain_and_delay(
     )
     if n_paths == 0:
         return np.ones(shape), np.zeros(shape)
+    if rows is not None:
+        sel = np.asarray(rows, dtype=bool)
+        if sel.shape != shape[:1]:
+            raise ConfigError(f"rows must have shape {shape[:1]}, got {sel.shape}")
+        gain, delay = np.ones(shape), np.zeros(shape)
+        gain[sel], delay[sel] = _rician_gain_and_delay(
+            kf[sel], a[sel], tau[sel], num_subcarriers, spacing_hz, with_delay
+        )
+        return gain, delay
+    return _rician_gain_and_delay(kf, a, tau, num_subcarriers, spacing_hz, with_delay)
+
+
+def _rician_gain_and_delay(
+    kf: FloatArray,
+    a: NDArray[np.complex128],
+    tau: FloatArray,
+    num_subcarriers: int,
+    spacing_hz: float,
+    with_delay: bool,
+) -> tuple[FloatArray, FloatArray]:
+    """Return the gain and (``with_delay``, else zeros) the mean excess delay of drawn channels.
+
+    The channels are ``(k_factor, scatter, delays_s)`` of :func:`draw_rician_paths`.
+    """
     gain = rician_wideband_gain(kf, a, tau, num_subcarriers=num_subcarriers, spacing_hz=spacing_hz)
-    delay = rician_mean_excess_delay_s(kf, a, tau) if with_delay else np.zeros(shape)
+    delay = rician_mean_excess_delay_s(kf, a, tau) if with_delay else np.zeros(kf.shape)
     return gain, delay

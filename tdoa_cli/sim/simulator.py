@@ -485,7 +485,15 @@ class _Generator:
         z = np.asarray(z, dtype=np.float64)
         return z, z[-1]
 
-    def block(self) -> _Occasions:
+    def block(self, need: BoolArray | None = None) -> _Occasions:
+        """Return the next :data:`BLOCK_OCCASIONS` occasions.
+
+        ``need`` ``[BLOCK_OCCASIONS]``: the occasions whose measurements will be used (None:
+        all). Every random number is drawn for every occasion either way, so the streams and
+        the needed occasions' values do not depend on it; the wideband fading gain and the
+        multipath delay of the others are not computed (gain 1, delay 0: their measurements
+        are placeholders, never to be used).
+        """
         cfg, m = self.cfg, BLOCK_OCCASIONS
         start = self.next_index
         self.next_index += m
@@ -537,6 +545,7 @@ class _Generator:
             spacing_hz=self.sc_spacing,
             with_delay=cfg.multipath_bias_scale > 0,
             uniforms=uniforms,
+            rows=need,
         )
         rx_dbm = cfg.tx_power_dbm - pl + 10.0 * np.log10(np.maximum(gain, 1e-30))
         snr_db = rx_dbm - cfg.noise_floor_dbm
@@ -578,6 +587,21 @@ class _Generator:
             err_m=err,
             mp_bias_m=mp_bias,
         )
+
+
+def _needed(starts: IntArray, k: int, block_start: int) -> BoolArray:
+    """Return which occasions of the block at ``block_start`` lie in a window of ``starts``.
+
+    ``starts`` are the first occasions of the kept windows, each ``k`` occasions long; the
+    result is ``[BLOCK_OCCASIONS]``.
+    """
+    m = BLOCK_OCCASIONS
+    lo = np.clip(starts - block_start, 0, m)
+    hi = np.clip(starts + k - block_start, 0, m)
+    delta = np.zeros(m + 1, dtype=np.int64)
+    np.add.at(delta, lo, 1)
+    np.add.at(delta, hi, -1)
+    return np.asarray(np.cumsum(delta[:m]) > 0, dtype=bool)
 
 
 # --------------------------------------------------------------------------------------------
@@ -653,35 +677,44 @@ class Simulation:
             blk = gen.block()
             yield blk if blk.start + len(blk) <= total else blk.slice(blk.start, total)
 
-    def batches(self, chunk_windows: int = 4096) -> Iterator[WindowBatch]:
+    def batches(self, chunk_windows: int = 4096, *, every: int = 1) -> Iterator[WindowBatch]:
         """Yield the run's windows in time order, ``chunk_windows`` windows per batch.
 
         The last batch may be shorter. Memory is bounded by the chunk size; the arrays do not depend on it.
         Each call starts a fresh, identical pass.
+
+        ``every`` > 1 yields only the first window of every ``every`` (windows ``0, every,
+        2 every, ...``; ``chunk_windows`` still counts all windows, so a batch holds
+        ``ceil(chunk_windows / every)`` of them when ``every`` divides ``chunk_windows``): the
+        same arrays as taking those windows from the full batches, at less cost, since the
+        occasions no kept window uses are simulated for their random draws only
+        (:meth:`_Generator.block`).
         """
-        if (
-            isinstance(chunk_windows, bool)
-            or not isinstance(chunk_windows, int | np.integer)
-            or chunk_windows < 1
-        ):
-            raise ConfigError(f"chunk_windows must be an integer >= 1, got {chunk_windows!r}")
+        for name, val in (("chunk_windows", chunk_windows), ("every", every)):
+            if isinstance(val, bool) or not isinstance(val, int | np.integer) or val < 1:
+                raise ConfigError(f"{name} must be an integer >= 1, got {val!r}")
         cfg = self.config
-        hop, k = cfg.effective_hop, cfg.k
+        hop, k, e = cfg.effective_hop, cfg.k, int(every)
         gen = self._new_generator()
         cache: list[_Occasions] = []
+        kept_starts = np.arange(0, cfg.n_windows, e, dtype=np.int64) * hop
         for w0 in range(0, cfg.n_windows, int(chunk_windows)):
             w1 = min(w0 + int(chunk_windows), cfg.n_windows)
-            a, b = w0 * hop, (w1 - 1) * hop + k
+            w = np.arange(-(-w0 // e) * e, w1, e, dtype=np.int64)
+            if w.size == 0:
+                continue
+            a, b = int(w[0]) * hop, int(w[-1]) * hop + k
             while not cache or cache[-1].start + len(cache[-1]) < b:
-                cache.append(gen.block())
+                need = None if e == 1 else _needed(kept_starts, k, gen.next_index)
+                cache.append(gen.block(need))
             cache = [c for c in cache if c.start + len(c) > a]
             occ = _Occasions.concat(cache).slice(a, b)
-            yield self._assemble(occ, w0, w1)
+            yield self._assemble(occ, w)
 
-    def _assemble(self, occ: _Occasions, w0: int, w1: int) -> WindowBatch:
+    def _assemble(self, occ: _Occasions, w: IntArray) -> WindowBatch:
+        """Return the windows ``w`` (indices, ``[B]``) from the occasions ``occ`` that hold them."""
         cfg = self.config
         hop, k, n = cfg.effective_hop, cfg.k, cfg.n_gnbs
-        w = np.arange(w0, w1, dtype=np.int64)
         idx = (w * hop - occ.start)[:, None] + np.arange(k)[None, :]  # [B, K]
         bsz = w.shape[0]
         batch = WindowBatch.empty(bsz, k, n, kind="toa" if cfg.kind == "toa" else "rstd")
