@@ -317,3 +317,35 @@ def test_parameter_validation() -> None:
         solve_window(a, m, m, v, t, kind="toa", velocity_prior_sigma_mps=(1.0, -1.0))
     with pytest.raises(ConfigError, match="max_iter must be an integer >= 1"):
         solve_window(a, m, m, v, t, kind="toa", max_iter=0)
+
+
+@pytest.mark.parametrize("bias", [False, True])
+@pytest.mark.parametrize("states", [3, 6])
+def test_small_batches_evaluate_bit_for_bit_as_large_ones(
+    bias: bool, states: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """lsq.evaluate stacks the coordinates for small batches (2..SMALL_BATCH windows): the cost,
+    step matrix and gradient must be those of the unstacked code exactly, with unused entries,
+    windows with an unobservable velocity and a velocity prior."""
+    from tdoa_cli.estimation import lsq
+
+    rng = np.random.default_rng(17)
+    n, k = 8, 5
+    anchors = np.column_stack([rng.uniform(-300, 300, (n, 2)), rng.uniform(5, 30, n)])
+    for b in (2, 3, 9, lsq.SMALL_BATCH):
+        y = rng.uniform(50, 500, (b, k, n))
+        w = np.where(rng.random((b, k, n)) < 0.8, rng.uniform(0.1, 2.0, (b, k, n)), 0.0)
+        t = -0.02 * np.arange(k)[::-1] * np.ones((b, 1))
+        prob = lsq.make_problem(anchors, y, w, t, bias=bias, prior=np.diag([1e-3, 1e-3, 0.1]))
+        prob = prob._replace(vfix=rng.random(b) < 0.3)
+        x = np.column_stack(
+            [rng.uniform(-200, 200, (b, 2)), rng.uniform(20, 150, b), rng.normal(0, 10, (b, 3))]
+        )[:, :states]
+        for newton in (True, False):
+            got = lsq.evaluate(x, prob, newton=newton)
+            with monkeypatch.context() as m:
+                m.setattr(lsq, "SMALL_BATCH", 0)  # the unstacked code for every size
+                want = lsq.evaluate(x, prob, newton=newton)
+            for g, wv in zip(got, want, strict=True):
+                assert g.shape == wv.shape
+                assert np.array_equal(g, wv), (b, newton)

@@ -230,6 +230,8 @@ def evaluate(
     information (nearly coplanar gNBs, ``docs/background.md`` §Position bound). Pair problems
     use the Gauss-Newton matrix only (their second-order term has two curvatures per row).
     """
+    if 2 <= x.shape[0] <= SMALL_BATCH and prob.anchors_b is None:
+        return _evaluate_stacked(x, prob, newton)
     s = x.shape[1]
     r, u, d = _geometry(x, prob)
     w = prob.w
@@ -261,6 +263,93 @@ def evaluate(
         if s == 6:
             g[:, 3 + i] = (prob.t * gk[i]).sum(axis=0)
     if s == 6:
+        pv = x[:, 3:] @ prob.prior
+        g[:, 3:] -= pv
+        cost = cost + (pv * x[:, 3:]).sum(axis=1)
+    return cost, a, g
+
+
+#: Batches of at most this many windows (and at least 2) are evaluated with the three
+#: coordinates and the six products stacked on a leading axis (:func:`_evaluate_stacked`):
+#: fewer, larger numpy calls, the same arithmetic. Most iterations of a batched solve run on a
+#: few unconverged windows, where the cost is numpy's fixed cost per call; above about 100
+#: windows the stacked arrays' copies cost more than the calls they save (measured in
+#: ``docs/benchmarks.md``).
+SMALL_BATCH = 64
+_PI = np.array([i for i, _ in _PAIRS])
+_PJ = np.array([j for _, j in _PAIRS])
+_PDIAG = np.array([p for p, (i, j) in enumerate(_PAIRS) if i == j])
+
+
+def _assemble_stacked(q: FloatArray, t: FloatArray, s: int, prior: FloatArray) -> FloatArray:
+    """:func:`_assemble` of the six entries stacked, ``q`` ``[6, K, B]`` in :data:`_PAIRS` order."""
+    out = np.empty((t.shape[1], s, s))
+    s0 = q.sum(axis=1).T
+    out[:, _PI, _PJ] = s0
+    out[:, _PJ, _PI] = s0
+    if s == 6:
+        s1 = (t * q).sum(axis=1).T
+        s2 = (t * t * q).sum(axis=1).T
+        out[:, _PI, 3 + _PJ] = s1
+        out[:, 3 + _PJ, _PI] = s1
+        out[:, _PJ, 3 + _PI] = s1
+        out[:, 3 + _PI, _PJ] = s1
+        out[:, 3 + _PI, 3 + _PJ] = s2
+        out[:, 3 + _PJ, 3 + _PI] = s2
+        out[:, 3:, 3:] += prior
+    return out
+
+
+def _evaluate_stacked(
+    x: FloatArray, prob: Problem, newton: bool
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """:func:`evaluate` (not pairs) with the coordinates on a leading axis, for small batches.
+
+    Every value is computed by the same operations in the same order as there (each element
+    of a stacked product is the same product; the sums run over the same axes of gNBs and
+    instances, in the same order), so the results are bit-identical to the unstacked code
+    (tested); only the number of numpy calls is smaller. Not for a single window: with one
+    window the arrays' last axis has length 1 and numpy may sum the gNB axis in another order.
+    """
+    s = x.shape[1]
+    t = prob.t
+    if s == 3:
+        pk = np.broadcast_to(x.T[:, None, :], (3, *t.shape))  # [3, K, B]
+    else:
+        pk = x[:, :3].T[:, None, :] + x[:, 3:].T[:, None, :] * t
+    comps = pk[:, :, None, :] - prob.anchors.T[:, None, :, None]  # [3, K, N, B]
+    sq = comps * comps
+    d = sq[0] + sq[1]
+    d += sq[2]
+    np.sqrt(d, out=d)
+    d_safe = np.maximum(d, 1e-12)
+    u = comps * (1.0 / d_safe)
+    w = prob.w
+    r = prob.y - d
+    if prob.bias:
+        sw1 = w.sum(axis=1, keepdims=True)
+        r = r - (w * r).sum(axis=1, keepdims=True) / np.where(sw1 > 0, sw1, 1.0)
+    wr = w * r
+    cost = (wr * r).sum(axis=(0, 1))
+    wu = w * u
+    gk = (wr * u).sum(axis=2)  # [3, K, B]
+    qe = (wu[_PI] * u[_PJ]).sum(axis=2)  # [6, K, B]
+    if prob.bias:
+        sw = w.sum(axis=1)
+        inv_sw = 1.0 / np.where(sw > 0, sw, 1.0)
+        swu = wu.sum(axis=2)
+        qe = qe - swu[_PI] * swu[_PJ] * inv_sw
+    a = _assemble_stacked(qe, t, s, prob.prior)
+    if newton:
+        c = wr / d_safe
+        sc = c.sum(axis=1)
+        he = qe + ((c * u)[_PI] * u[_PJ]).sum(axis=2)
+        he[_PDIAG] -= sc
+        a = _prefer_pd(_assemble_stacked(he, t, s, prob.prior), a, prob.vfix)
+    g = np.empty((x.shape[0], s))
+    g[:, :3] = gk.sum(axis=1).T
+    if s == 6:
+        g[:, 3:] = (t * gk).sum(axis=1).T
         pv = x[:, 3:] @ prob.prior
         g[:, 3:] -= pv
         cost = cost + (pv * x[:, 3:]).sum(axis=1)
