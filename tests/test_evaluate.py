@@ -176,11 +176,14 @@ def test_masking_leading_instances_equals_cutting_them(kind):
 
 @pytest.mark.parametrize("kind", ["toa", "rstd"])
 def test_snapshot_chains_in_one_solver_call_give_each_chains_fixes(kind):
-    """run_snapshot_chains (the study's path: the chains' windows stacked into one solver call)
+    """run_snapshot_chains_of (the study's path: the chains' windows stacked into one solver call)
     gives every chain the statuses of its own run_chain and the same positions up to the
     summation order (sub-nanometre); covariances are NaN when not asked for; a window chain
     is refused."""
-    from tdoa_cli.estimation.pipeline import make_chain, run_snapshot_chains
+    from tdoa_cli.estimation.pipeline import make_chain, run_snapshot_chains_of
+
+    def run_snapshot_chains(batch, dep, chains, pc, prep, **kw):
+        return run_snapshot_chains_of([(batch, prep)], dep, chains, pc, **kw)[0]
 
     cfg = small_config(kind=kind, runs=30, deployments=1, ks=(3,))
     sim = Simulation(ev.sim_config(cfg, SC30, 0))
@@ -206,6 +209,22 @@ def test_snapshot_chains_in_one_solver_call_give_each_chains_fixes(kind):
         assert np.isnan(res_bare.fixes.covariance_m2).all()
     with pytest.raises(ConfigError, match="not a snapshot chain"):
         run_snapshot_chains(batch, dep, [make_chain([], estimator="window")], pc, prep)
+    # several batches of other lengths and sizes (the study's window-length groups), one call
+    parts = [ev.last_instances(batch.take(np.arange(7)), 2), batch]
+    multi = run_snapshot_chains_of([(p, None) for p in parts], dep, chains, pc, covariance=False)
+    assert [len(r) for r in multi] == [len(chains)] * 2
+    for part, results in zip(parts, multi, strict=True):
+        for ch, res in zip(chains, results, strict=True):
+            want = run_chain(part, dep, ch, pc)
+            assert len(res.fixes.status) == len(part)
+            assert np.array_equal(res.fixes.status, want.fixes.status), ch.chain_id
+            np.testing.assert_allclose(
+                res.fixes.position_m, want.fixes.position_m, rtol=0, atol=1e-9
+            )
+    with pytest.raises(ConfigError, match="share kind"):
+        run_snapshot_chains_of(
+            [(batch, None), (replace(batch, kind="pair"), None)], dep, chains, pc
+        )
 
 
 def test_concat_batches():

@@ -7,7 +7,7 @@ One library call, :func:`run_study`, does it all; ``tdoa evaluate`` parses optio
 renders the :class:`StudyResult`. Nothing here re-implements the science: windows come from
 :class:`tdoa_cli.sim.simulator.Simulation`, every method runs through
 :func:`tdoa_cli.estimation.pipeline.run_chain` (the code path of ``tdoa denoise``; the snapshot
-chains through :func:`~tdoa_cli.estimation.pipeline.run_snapshot_chains`, the same steps with
+chains through :func:`~tdoa_cli.estimation.pipeline.run_snapshot_chains_of`, the same steps with
 one solver call for all of them), bounds come
 from :mod:`tdoa_cli.estimation.bounds`.
 
@@ -80,12 +80,14 @@ from tdoa_cli.estimation.pipeline import (
     BASELINE_ID,
     WINDOW_CHAIN_ID,
     Chain,
+    ChainResult,
     PipelineConfig,
+    Prepared,
     make_chain,
     position_bounds,
     prepare,
     run_chain,
-    run_snapshot_chains,
+    run_snapshot_chains_of,
 )
 from tdoa_cli.estimation.solve import height_limits
 from tdoa_cli.estimation.window import SUGGESTED_VELOCITY_PRIOR_SIGMA_MPS
@@ -970,12 +972,15 @@ def _run_deployment(cfg: StudyConfig, index: int) -> _DeploymentErrors:
                     fl.append(p)
             took = [p.take(np.arange(0, len(p), stride)) for p in parts] if every == 1 else parts
             n_c = len(took[0])
-            for cut, group in k_groups:
-                pieces = [(cfg.scenarios[i].name, k) for i in g for k in group]
-                big = concat_batches(
+            bigs = [
+                concat_batches(
                     [mask_leading_instances(last_instances(t, cut), k) for t in took for k in group]
                 )
-                out = _run_batch(cfg, methods, method_pc, pc, big, dep)
+                for cut, group in k_groups
+            ]
+            outs = _run_batches(cfg, methods, method_pc, pc, bigs, dep)
+            for (_, group), out in zip(k_groups, outs, strict=True):
+                pieces = [(cfg.scenarios[i].name, k) for i in g for k in group]
                 for mid, (e3, eh) in out.items():
                     for j, (name, k) in enumerate(pieces):
                         sl = slice(j * n_c, (j + 1) * n_c)
@@ -1006,27 +1011,53 @@ def _run_deployment(cfg: StudyConfig, index: int) -> _DeploymentErrors:
     return _DeploymentErrors(index, err, summ)
 
 
-def _run_batch(
+def _run_batches(
+    cfg: StudyConfig,
+    methods: Sequence[Method],
+    method_pc: Mapping[str, PipelineConfig],
+    pc: PipelineConfig,
+    batches: Sequence[WindowBatch],
+    dep: Deployment,
+) -> list[dict[str, tuple[FloatArray, FloatArray]]]:
+    """Baseline, methods and bounds on each batch: ``id -> (err_3d_m, err_h_m)`` (bounds: PEBs).
+
+    The batches are one deployment's windows cut to different lengths
+    (:func:`window_length_groups`); the snapshot fixes of all of them (the baseline and the
+    snapshot methods of the study's own configuration) come from one solver call.
+    """
+    with warnings.catch_warnings():
+        # RSTD instances with no valid neighbour (the masked ones) make prepare() take the
+        # median of an empty set; the value is never used (the instance is not valid).
+        warnings.filterwarnings("ignore", "All-NaN slice", RuntimeWarning)
+        preps = [prepare(batch, dep, pc) for batch in batches]
+    # the study uses the positions only: no covariances (the same positions, less work)
+    shared = [m for m in methods if m.chain.estimator == "snapshot" and method_pc[m.id] is pc]
+    snaps = run_snapshot_chains_of(
+        list(zip(batches, preps, strict=True)),
+        dep,
+        [BASELINE, *(m.chain for m in shared)],
+        pc,
+        covariance=False,
+    )
+    return [
+        _batch_errors(cfg, methods, method_pc, pc, batch, dep, prep, snap, shared)
+        for batch, prep, snap in zip(batches, preps, snaps, strict=True)
+    ]
+
+
+def _batch_errors(
     cfg: StudyConfig,
     methods: Sequence[Method],
     method_pc: Mapping[str, PipelineConfig],
     pc: PipelineConfig,
     batch: WindowBatch,
     dep: Deployment,
+    prep: Prepared,
+    snap: Sequence[ChainResult],
+    shared: Sequence[Method],
 ) -> dict[str, tuple[FloatArray, FloatArray]]:
-    """Baseline, methods and bounds on one batch: ``id -> (err_3d_m, err_h_m)`` (bounds: PEBs)."""
-    with warnings.catch_warnings():
-        # RSTD instances with no valid neighbour (the masked ones) make prepare() take the
-        # median of an empty set; the value is never used (the instance is not valid).
-        warnings.filterwarnings("ignore", "All-NaN slice", RuntimeWarning)
-        prep = prepare(batch, dep, pc)
+    """Return the errors of one batch, given the fixes ``snap`` of the baseline and ``shared``."""
     out: dict[str, tuple[FloatArray, FloatArray]] = {}
-    # the study uses the positions only: no covariances (the same positions, less work); the
-    # baseline and the snapshot methods of the study's own configuration share one solver call
-    shared = [m for m in methods if m.chain.estimator == "snapshot" and method_pc[m.id] is pc]
-    snap = run_snapshot_chains(
-        batch, dep, [BASELINE, *(m.chain for m in shared)], pc, prep, covariance=False
-    )
     results = {BASELINE_ID: snap[0], **{m.id: r for m, r in zip(shared, snap[1:], strict=True)}}
     for mid in (BASELINE_ID, *(m.id for m in methods)):
         res = results.get(mid)

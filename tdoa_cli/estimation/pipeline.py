@@ -690,7 +690,7 @@ def run_chain(
         denoised = np.full((b, n), np.nan)
     else:
         inputs = _snapshot_inputs(batch, dep, chain, cfg, prep, covariance)
-        fixes = _snapshot_solve(batch, dep, cfg, prep, [inputs])
+        fixes = _snapshot_solve(dep, cfg, [(batch, prep, [inputs])])
         return _snapshot_result(batch, dep, chain, inputs, fixes, covariance)
     if not covariance:
         fixes.covariance_m2 = np.full_like(fixes.covariance_m2, np.nan)
@@ -700,39 +700,58 @@ def run_chain(
     return ChainResult(chain, fixes, denoised, errors)
 
 
-def run_snapshot_chains(
-    batch: WindowBatch,
+def run_snapshot_chains_of(
+    parts: Sequence[tuple[WindowBatch, Prepared | None]],
     dep: Deployment,
     chains: Sequence[Chain],
     cfg: PipelineConfig,
-    prepared: Prepared | None = None,
     *,
     covariance: bool = True,
-) -> list[ChainResult]:
-    """Return :func:`run_chain` of each snapshot chain of ``chains`` on ``batch``.
+) -> list[list[ChainResult]]:
+    """Return :func:`run_chain` of each snapshot chain of ``chains`` on each batch of ``parts``.
 
-    The chains' filters and error models run one by one; their fixes come from one solver call
-    over every chain's windows (``len(chains) x B`` windows), so the solver's fixed cost per
-    call and per iteration (most iterations run on a few unconverged windows) is paid once.
-    Every window is solved on its own, as in :func:`run_chain`; the only difference can be in
-    the last bit of a position, where numpy's summation order depends on the batch's shape.
-    Raises :class:`ConfigError` for a chain that is not a snapshot estimator.
+    ``parts``: ``(batch, prepared or None)``; the result is ``[part][chain]``. The chains'
+    filters and error models run one by one; their fixes come from one solver call over every
+    part's and chain's windows (part after part, chain after chain), so the solver's fixed cost
+    per call and per iteration (most iterations run on a few unconverged windows) is paid once.
+    The batches may differ in their number of windows and instances (the study's window lengths
+    cut to different lengths), not in kind or columns: a snapshot fix uses each chain's latest
+    estimates ``[B, N]`` only. Every window is solved on its own, as in :func:`run_chain`; the
+    only difference can be in the last bit of a position, where numpy's summation order depends
+    on the batch's shape. Raises :class:`ConfigError` for a chain that is not a snapshot
+    estimator.
     """
     for chain in chains:
         if chain.estimator != "snapshot":
             raise ConfigError(f"{chain.chain_id}: not a snapshot chain ({chain.estimator})")
-    prep = prepared if prepared is not None else prepare(batch, dep, cfg)
-    inputs = [_snapshot_inputs(batch, dep, chain, cfg, prep, covariance) for chain in chains]
-    if not inputs:
-        return []
-    fixes = _snapshot_solve(batch, dep, cfg, prep, inputs)
-    b = len(batch)
-    return [
-        _snapshot_result(
-            batch, dep, chain, inp, _fixes_rows(fixes, slice(i * b, (i + 1) * b)), covariance
-        )
-        for i, (chain, inp) in enumerate(zip(chains, inputs, strict=True))
+    if not chains or not parts:
+        return [[] for _ in parts]
+    first = parts[0][0]
+    for batch, _ in parts:
+        if batch.kind != first.kind or batch.shape[2] != first.shape[2]:
+            raise ConfigError("run_snapshot_chains_of: the batches must share kind and columns")
+        if batch.kind == "pair" and not all(
+            np.array_equal(x, y) for x, y in zip(batch.pair_cols, first.pair_cols, strict=True)
+        ):
+            raise ConfigError("run_snapshot_chains_of: the batches must share their pair columns")
+    preps = [p if p is not None else prepare(b, dep, cfg) for b, p in parts]
+    inputs = [
+        [_snapshot_inputs(b, dep, chain, cfg, prep, covariance) for chain in chains]
+        for (b, _), prep in zip(parts, preps, strict=True)
     ]
+    groups = [(b, prep, inp) for (b, _), prep, inp in zip(parts, preps, inputs, strict=True)]
+    fixes = _snapshot_solve(dep, cfg, groups)
+    out: list[list[ChainResult]] = []
+    at = 0
+    for b, _, inp in groups:
+        n = len(b)
+        res = []
+        for chain, ci in zip(chains, inp, strict=True):
+            rows = _fixes_rows(fixes, slice(at, at + n))
+            res.append(_snapshot_result(b, dep, chain, ci, rows, covariance))
+            at += n
+        out.append(res)
+    return out
 
 
 @dataclass
@@ -773,31 +792,38 @@ def _snapshot_inputs(
 
 
 def _snapshot_solve(
-    batch: WindowBatch,
     dep: Deployment,
     cfg: PipelineConfig,
-    prep: Prepared,
-    inputs: Sequence[_SnapshotInputs],
+    groups: Sequence[tuple[WindowBatch, Prepared, Sequence[_SnapshotInputs]]],
 ) -> Fixes:
-    """Solve the snapshot fixes of every chain's inputs in one call (chain after chain)."""
-    anchors, extra = column_anchors(batch, dep)
-    c, b = len(inputs), len(batch)
-    if c == 1:
-        inp = inputs[0]
+    """Solve the snapshot fixes of every chain's inputs in one call.
+
+    ``groups``: ``(batch, prepared, inputs of each chain)``, solved batch after batch, chain
+    after chain; the batches share kind and columns.
+    """
+    anchors, extra = column_anchors(groups[0][0], dep)
+    if len(groups) == 1 and len(groups[0][2]) == 1:
+        batch, prep, (inp,) = groups[0]
         meas, var, ok = np.where(inp.ok, inp.denoised, np.nan), inp.weight_var_m2, inp.ok
         scale_known, ref = prep.scale_known, batch.ref
     else:
-        meas = np.concatenate([np.where(i.ok, i.denoised, np.nan) for i in inputs])
-        var = np.concatenate([i.weight_var_m2 for i in inputs])
-        ok = np.concatenate([i.ok for i in inputs])
-        scale_known = np.tile(np.broadcast_to(np.asarray(prep.scale_known, dtype=bool), (b,)), c)
-        ref = np.tile(batch.ref, c)
+        every = [(batch, prep, i) for batch, prep, inputs in groups for i in inputs]
+        meas = np.concatenate([np.where(i.ok, i.denoised, np.nan) for _, _, i in every])
+        var = np.concatenate([i.weight_var_m2 for _, _, i in every])
+        ok = np.concatenate([i.ok for _, _, i in every])
+        scale_known = np.concatenate(
+            [
+                np.broadcast_to(np.asarray(prep.scale_known, dtype=bool), (len(batch),))
+                for batch, prep, _ in every
+            ]
+        )
+        ref = np.concatenate([batch.ref for batch, _, _ in every])
     return robust.robust_solve(
         anchors,
         meas,
         var,
         ok,
-        kind=batch.kind,
+        kind=groups[0][0].kind,
         robust=cfg.robust,
         scale_known=scale_known,
         ref=ref,
