@@ -227,6 +227,52 @@ def test_snapshot_chains_in_one_solver_call_give_each_chains_fixes(kind):
         )
 
 
+@pytest.mark.parametrize("kind", ["toa", "rstd"])
+def test_window_chains_in_one_call_give_each_chains_fixes(kind):
+    """run_window_chains (the study's path for its window methods: the windows once per
+    velocity prior in one fit) gives every chain the statuses, iterations and, up to the
+    summation order, the positions and covariances of its own run_chain; a robust chain runs
+    on its own; a snapshot chain is refused."""
+    from tdoa_cli.estimation.pipeline import make_chain, run_window_chains
+
+    cfg = small_config(kind=kind, runs=40, deployments=1, ks=(5,))
+    sim = Simulation(ev.sim_config(cfg, SC30, 0))
+    batch = ev.mask_leading_instances(next(iter(sim.batches(sim.n_windows))), 4)
+    dep = sim.deployment
+    pc = PipelineConfig()
+    win = make_chain([], estimator="window")
+    chains = [
+        (win, pc),
+        (win, replace(pc, velocity_prior_sigma_mps=(30.0, 3.0))),
+        (win, replace(pc, velocity_prior_sigma_mps=(5.0, 0.5))),
+        (win, replace(pc, robust="huber")),
+    ]
+    prep = prepare(batch, dep, pc)
+    for covariance in (True, False):
+        got = run_window_chains(batch, dep, chains, prep, covariance=covariance)
+        assert len(got) == len(chains)
+        for (ch, c), res in zip(chains, got, strict=True):
+            want = run_chain(batch, dep, ch, c, prep, covariance=covariance)
+            assert np.array_equal(res.fixes.status, want.fixes.status)
+            assert np.array_equal(res.fixes.iterations, want.fixes.iterations)
+            np.testing.assert_allclose(
+                res.fixes.position_m, want.fixes.position_m, rtol=0, atol=1e-9
+            )
+            np.testing.assert_allclose(
+                res.fixes.velocity_mps, want.fixes.velocity_mps, rtol=1e-9, atol=1e-9
+            )
+            np.testing.assert_allclose(
+                res.fixes.covariance_m2, want.fixes.covariance_m2, rtol=1e-8, atol=1e-12
+            )
+            np.testing.assert_allclose(
+                res.errors["err_3d_m"], want.errors["err_3d_m"], rtol=0, atol=1e-9
+            )
+    # the priors make a difference (the test is not comparing a chain with itself)
+    assert not np.allclose(got[0].fixes.position_m, got[2].fixes.position_m, equal_nan=True)
+    with pytest.raises(ConfigError, match="not a window chain"):
+        run_window_chains(batch, dep, [(BASELINE, pc)], prep)
+
+
 def test_concat_batches():
     cfg = small_config()
     sim = Simulation(ev.sim_config(cfg, SC30, 0))

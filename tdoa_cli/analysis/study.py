@@ -88,6 +88,7 @@ from tdoa_cli.estimation.pipeline import (
     prepare,
     run_chain,
     run_snapshot_chains_of,
+    run_window_chains,
 )
 from tdoa_cli.estimation.solve import height_limits
 from tdoa_cli.estimation.window import SUGGESTED_VELOCITY_PRIOR_SIGMA_MPS
@@ -922,6 +923,15 @@ def window_length_groups(ks: Sequence[int], sim_k: int) -> list[tuple[int, list[
     return [*out, (sim_k, rest)] if rest else out
 
 
+#: The window-estimator methods of a batch are fitted in one call
+#: (:func:`tdoa_cli.estimation.pipeline.run_window_chains`) when their windows' values (methods x
+#: windows x instances x gNBs) are at most this many: the call's fixed cost is then paid once;
+#: larger stacked arrays cost more per value than that saves (measured in docs/benchmarks.md;
+#: the default study's short window lengths are fitted together, 40 320 values, the long ones
+#: apart, 2 x 57 600).
+MERGE_WINDOW_VALUES = 65536
+
+
 def _run_deployment(cfg: StudyConfig, index: int) -> _DeploymentErrors:
     """Run deployment ``index`` of every scenario.
 
@@ -1059,6 +1069,12 @@ def _batch_errors(
     """Return the errors of one batch, given the fixes ``snap`` of the baseline and ``shared``."""
     out: dict[str, tuple[FloatArray, FloatArray]] = {}
     results = {BASELINE_ID: snap[0], **{m.id: r for m, r in zip(shared, snap[1:], strict=True)}}
+    wins = [m for m in methods if m.chain.estimator == "window"]
+    if len(wins) > 1 and len(wins) * batch.valid.size <= MERGE_WINDOW_VALUES:
+        fits = run_window_chains(
+            batch, dep, [(m.chain, method_pc[m.id]) for m in wins], prep, covariance=False
+        )
+        results.update({m.id: r for m, r in zip(wins, fits, strict=True)})
     for mid in (BASELINE_ID, *(m.id for m in methods)):
         res = results.get(mid)
         if res is None:

@@ -92,7 +92,8 @@ class Problem(NamedTuple):
 
     ``anchors`` ``[N, 3]``; ``y`` ``[K, N, B]`` measurements (0 where unused); ``w`` ``[K, N, B]``
     weights (0 where unused); ``t`` ``[K, B]`` instance times (s, 0 where unused); ``bias``: one
-    common bias per instance is eliminated (RSTD); ``prior`` ``[3, 3]`` velocity information;
+    common bias per instance is eliminated (RSTD); ``prior`` ``[3, 3]`` velocity information
+    (or ``[B, 3, 3]``, one per window, diagonal: :func:`prior_velocity`);
     ``vfix`` ``[B]`` windows whose velocity is unobservable (damped to stay at its start).
     ``anchors_b`` ``[N, 3]`` (pair measurements only): the second anchor of each column; the
     model is then ``||p - a_n|| - ||p - b_n||`` with gradient ``u_a - u_b`` (no bias).
@@ -110,8 +111,25 @@ class Problem(NamedTuple):
     def take(self, idx: IntArray) -> Problem:
         """Return the problem of the windows ``idx``."""
         return self._replace(
-            y=self.y[:, :, idx], w=self.w[:, :, idx], t=self.t[:, idx], vfix=self.vfix[idx]
+            y=self.y[:, :, idx],
+            w=self.w[:, :, idx],
+            t=self.t[:, idx],
+            vfix=self.vfix[idx],
+            prior=self.prior[idx] if self.prior.ndim == 3 else self.prior,
         )
+
+
+def prior_velocity(v: FloatArray, prior: FloatArray) -> FloatArray:
+    """Return ``v P`` ``[B, 3]`` of velocities ``v`` ``[B, 3]`` and the prior information ``P``.
+
+    ``P`` is ``[3, 3]`` for every window (a matrix product) or ``[B, 3, 3]``, one per window:
+    then the sum over ``i`` of ``v_i P_ij`` runs in order; for the diagonal priors of the window
+    estimator both give ``v_j P_jj`` exactly (the other terms are exact zeros).
+    """
+    if prior.ndim == 3:
+        out: FloatArray = (v[:, :, None] * prior).sum(axis=1)
+        return out
+    return np.asarray(v @ prior, dtype=np.float64)
 
 
 def make_problem(
@@ -263,7 +281,7 @@ def evaluate(
         if s == 6:
             g[:, 3 + i] = (prob.t * gk[i]).sum(axis=0)
     if s == 6:
-        pv = x[:, 3:] @ prob.prior
+        pv = prior_velocity(x[:, 3:], prob.prior)
         g[:, 3:] -= pv
         cost = cost + (pv * x[:, 3:]).sum(axis=1)
     return cost, a, g
@@ -350,7 +368,7 @@ def _evaluate_stacked(
     g[:, :3] = gk.sum(axis=1).T
     if s == 6:
         g[:, 3:] = (t * gk).sum(axis=1).T
-        pv = x[:, 3:] @ prob.prior
+        pv = prior_velocity(x[:, 3:], prob.prior)
         g[:, 3:] -= pv
         cost = cost + (pv * x[:, 3:]).sum(axis=1)
     return cost, a, g

@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 
 from tdoa_cli.errors import ConfigError
 from tdoa_cli.estimation import bounds, filters, robust, solve
+from tdoa_cli.estimation.window import fixes_rows, solve_window_priors
 from tdoa_cli.model.batch import (
     RECEIVER_SIDES,
     Deployment,
@@ -700,6 +701,86 @@ def run_chain(
     return ChainResult(chain, fixes, denoised, errors)
 
 
+def run_window_chains(
+    batch: WindowBatch,
+    dep: Deployment,
+    chains: Sequence[tuple[Chain, PipelineConfig]],
+    prepared: Prepared | None = None,
+    *,
+    covariance: bool = True,
+) -> list[ChainResult]:
+    """Return :func:`run_chain` of each window-estimator chain, with its configuration, on ``batch``.
+
+    Chains whose configurations differ only in the velocity prior (the study's ``window-ls``
+    with and without one) are fitted in one call of
+    :func:`~tdoa_cli.estimation.window.solve_window_priors` (the windows once per prior), so
+    the fit's fixed cost per call and per iteration is paid once; each window is fitted on its
+    own, the same as by :func:`run_chain` up to the last bit of a position (numpy's summation
+    order depends on the batch's shape). The others (a robust fit, another configuration, the
+    TOA clock bias) go through :func:`run_chain` one by one. ``prepared`` must be
+    :func:`prepare` of the first chain's configuration (the velocity prior is not used there).
+    Raises :class:`ConfigError` for a chain that is not a window estimator.
+    """
+    for chain, _ in chains:
+        if chain.estimator != "window":
+            raise ConfigError(f"{chain.chain_id}: not a window chain ({chain.estimator})")
+    if not chains:
+        return []
+    cfg0 = chains[0][1]
+    prep = prepared if prepared is not None else prepare(batch, dep, cfg0)
+    base = replace(cfg0, velocity_prior_sigma_mps=None)
+    together = [
+        i
+        for i, (_, cfg) in enumerate(chains)
+        if replace(cfg, velocity_prior_sigma_mps=None) == base
+        and cfg.robust == "none"
+        and not (cfg.clock_bias and batch.kind == "toa")
+    ]
+    out: list[ChainResult | None] = [None] * len(chains)
+    if len(together) > 1:
+        anchors, extra = column_anchors(batch, dep)
+        fixes = solve_window_priors(
+            anchors,
+            prep.meas_m,
+            prep.var_m2,
+            prep.valid,
+            prep.t_s,
+            kind=batch.kind,
+            priors=[chains[i][1].velocity_prior_sigma_mps for i in together],
+            ref=batch.ref,
+            max_speed_mps=base.max_speed_mps,
+            **base.geometry_kwargs(dep),
+            **extra,
+        )
+        for i, fx in zip(together, fixes, strict=True):
+            chain, cfg = chains[i]
+            out[i] = _window_result(batch, dep, chain, cfg, prep, fx, covariance)
+    for i, (chain, cfg) in enumerate(chains):
+        if out[i] is None:
+            out[i] = run_chain(batch, dep, chain, cfg, prep, covariance=covariance)
+    return [r for r in out if r is not None]
+
+
+def _window_result(
+    batch: WindowBatch,
+    dep: Deployment,
+    chain: Chain,
+    cfg: PipelineConfig,
+    prep: Prepared,
+    fixes: Fixes,
+    covariance: bool,
+) -> ChainResult:
+    """Return the :class:`ChainResult` of a window chain from its fixes (as :func:`run_chain`)."""
+    if prep.rtd_var_m2 is not None and covariance:
+        fixes.covariance_m2 = _with_window_offsets(batch, dep, cfg, prep, fixes)
+    if not covariance:
+        fixes.covariance_m2 = np.full_like(fixes.covariance_m2, np.nan)
+    errors = None
+    if batch.truth_pos_m is not None:
+        errors = position_errors(fixes.position_m, batch.truth_pos_m[:, -1, :])
+    return ChainResult(chain, fixes, np.full(batch.shape[::2], np.nan), errors)
+
+
 def run_snapshot_chains_of(
     parts: Sequence[tuple[WindowBatch, Prepared | None]],
     dep: Deployment,
@@ -747,7 +828,7 @@ def run_snapshot_chains_of(
         n = len(b)
         res = []
         for chain, ci in zip(chains, inp, strict=True):
-            rows = _fixes_rows(fixes, slice(at, at + n))
+            rows = fixes_rows(fixes, slice(at, at + n))
             res.append(_snapshot_result(b, dep, chain, ci, rows, covariance))
             at += n
         out.append(res)
@@ -831,20 +912,6 @@ def _snapshot_solve(
         **cfg.geometry_kwargs(dep),
         **_solve_kwargs(cfg),
         **extra,
-    )
-
-
-def _fixes_rows(fixes: Fixes, rows: slice) -> Fixes:
-    """Return the fixes of the windows ``rows`` (copies)."""
-    return Fixes(
-        position_m=fixes.position_m[rows].copy(),
-        covariance_m2=fixes.covariance_m2[rows].copy(),
-        residual_rms_m=fixes.residual_rms_m[rows].copy(),
-        iterations=fixes.iterations[rows].copy(),
-        status=fixes.status[rows].copy(),
-        n_used=fixes.n_used[rows].copy(),
-        velocity_mps=None if fixes.velocity_mps is None else fixes.velocity_mps[rows].copy(),
-        excluded=None if fixes.excluded is None else fixes.excluded[rows].copy(),
     )
 
 

@@ -25,6 +25,9 @@ closed_form_start`) with ``v = 0``. The height bound applies to ``p_K``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import Any
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -161,12 +164,114 @@ def solve_window(
         :data:`~tdoa_cli.estimation.solve.MIN_GNBS`, or fewer measurements than unknowns) give
         ``STATUS_TOO_FEW``.
     """
+    prior = velocity_prior_info(velocity_prior_sigma_mps)
+    b = np.shape(meas_m)[0] if np.ndim(meas_m) == 3 else 0
+    return _solve_window(
+        anchors_m,
+        meas_m,
+        var_m2,
+        valid,
+        t_s,
+        kind=kind,
+        ref=ref,
+        prior=prior,
+        has_prior=np.full(b, velocity_prior_sigma_mps is not None),
+        max_iter=max_iter,
+        tol_m=tol_m,
+        z_min_m=z_min_m,
+        z_max_m=z_max_m,
+        receiver_side=receiver_side,
+        max_speed_mps=max_speed_mps,
+        gate_m=gate_m,
+        anchors_b_m=anchors_b_m,
+    )
+
+
+def solve_window_priors(
+    anchors_m: ArrayLike,
+    meas_m: ArrayLike,
+    var_m2: ArrayLike,
+    valid: ArrayLike,
+    t_s: ArrayLike,
+    *,
+    kind: MeasurementKind,
+    priors: Sequence[tuple[float, float] | None],
+    ref: ArrayLike | None = None,
+    **kwargs: Any,
+) -> list[Fixes]:
+    """Return :func:`solve_window` of the same windows once per velocity prior of ``priors``.
+
+    The windows are stacked once per prior (``len(priors) x B``, prior after prior) and fitted
+    in one call, each with its own prior information, so the fit's fixed cost per call and per
+    iteration is paid once. Every window is fitted on its own, as by :func:`solve_window` with
+    that prior: the priors are diagonal, so a window's arithmetic is the same, up to the last
+    bit where numpy's summation order depends on the batch's shape. ``kwargs``: the other
+    options of :func:`solve_window`.
+    """
+    infos = [velocity_prior_info(p) for p in priors]
+    y = np.asarray(meas_m, dtype=np.float64)
+    if y.ndim != 3 or not priors:
+        raise ConfigError(f"meas_m must have shape [B, K, N] and priors one entry, got {y.shape}")
+    b, c = y.shape[0], len(priors)
+    r = None if ref is None else np.tile(np.broadcast_to(np.asarray(ref), (b,)), c)
+    fixes = _solve_window(
+        anchors_m,
+        np.concatenate([y] * c),
+        np.concatenate([np.asarray(var_m2, dtype=np.float64)] * c),
+        np.concatenate([np.asarray(valid, dtype=bool)] * c),
+        np.concatenate([np.asarray(t_s, dtype=np.float64)] * c),
+        kind=kind,
+        ref=r,
+        prior=np.repeat(np.stack(infos), b, axis=0),
+        has_prior=np.repeat([p is not None for p in priors], b),
+        **kwargs,
+    )
+    return [fixes_rows(fixes, slice(i * b, (i + 1) * b)) for i in range(c)]
+
+
+def fixes_rows(fixes: Fixes, rows: slice) -> Fixes:
+    """Return the fixes of the windows ``rows`` (copies)."""
+    return Fixes(
+        position_m=fixes.position_m[rows].copy(),
+        covariance_m2=fixes.covariance_m2[rows].copy(),
+        residual_rms_m=fixes.residual_rms_m[rows].copy(),
+        iterations=fixes.iterations[rows].copy(),
+        status=fixes.status[rows].copy(),
+        n_used=fixes.n_used[rows].copy(),
+        velocity_mps=None if fixes.velocity_mps is None else fixes.velocity_mps[rows].copy(),
+        excluded=None if fixes.excluded is None else fixes.excluded[rows].copy(),
+    )
+
+
+def _solve_window(
+    anchors_m: ArrayLike,
+    meas_m: ArrayLike,
+    var_m2: ArrayLike,
+    valid: ArrayLike,
+    t_s: ArrayLike,
+    *,
+    kind: MeasurementKind,
+    ref: ArrayLike | None,
+    prior: FloatArray,
+    has_prior: BoolArray,
+    max_iter: int = 20,
+    tol_m: float = 1e-4,
+    z_min_m: float | None = None,
+    z_max_m: float | None = None,
+    receiver_side: ReceiverSide = "either",
+    max_speed_mps: float = DEFAULT_MAX_SPEED_MPS,
+    gate_m: float | None = None,
+    anchors_b_m: ArrayLike | None = None,
+) -> Fixes:
+    """:func:`solve_window` with the prior information ``prior`` given.
+
+    ``[3, 3]`` for every window or ``[B, 3, 3]`` per window; ``has_prior`` ``[B]``: the windows
+    with a prior.
+    """
     check_kind(kind)
     max_iter = check_positive_int("max_iter", max_iter)
     tol_m = check_positive_float("tol_m", tol_m)
     max_speed_mps = check_positive_float("max_speed_mps", max_speed_mps)
-    prior = velocity_prior_info(velocity_prior_sigma_mps)
-    has_prior = velocity_prior_sigma_mps is not None
     a = check_anchors(anchors_m)
     ab = pair_anchors(kind, a, anchors_b_m)
     site = a if ab is None else np.concatenate([a, ab], axis=0)
@@ -206,7 +311,7 @@ def solve_window(
     t_hi = np.where(inst, t0, -np.inf).max(axis=1)
     t_lo = np.where(inst, t0, np.inf).min(axis=1)
     moving = inst.any(axis=1) & (t_hi > t_lo)
-    vfix: BoolArray = ~moving & (not has_prior)
+    vfix: BoolArray = ~moving & ~has_prior
     n_unknown = np.where(vfix | has_prior, 3, 6)
     enough = (n_used >= MIN_GNBS[kind]) & (n_meas >= n_unknown) & pairs_ok
 
@@ -217,7 +322,13 @@ def solve_window(
     if idx.size == 0:
         return out
     prob = make_problem(
-        a, yk[idx], w[idx], t0[idx], bias=kind == "rstd", prior=prior, anchors_b_m=ab
+        a,
+        yk[idx],
+        w[idx],
+        t0[idx],
+        bias=kind == "rstd",
+        prior=prior[idx] if prior.ndim == 3 else prior,
+        anchors_b_m=ab,
     )
     prob = prob._replace(vfix=vfix[idx])
     lo, hi = height_limits(site, receiver_side, z_min_m, z_max_m)
@@ -246,7 +357,8 @@ def solve_window(
     if lost.any():
         li = np.flatnonzero(lost)
         sigma = (max_speed_mps, max_speed_mps)
-        pl = prob.take(li)._replace(prior=prob.prior + velocity_prior_info(sigma))
+        pl = prob.take(li)
+        pl = pl._replace(prior=pl.prior + velocity_prior_info(sigma))
         sl = [np.concatenate([x0[li, :3], np.zeros((li.size, 3))], axis=1) for x0 in starts]
         xl, il, stl, infl = _fit(pl, sl, bounds.take(li), max_iter, tol_m, dof[li])
         x[li], info[li], iters[li] = xl, infl, iters[li] + il
