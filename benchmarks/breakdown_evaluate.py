@@ -8,7 +8,8 @@ function, exactly as one worker of ``tdoa evaluate`` does, after one warm-up dep
 and caches outside the figures). A few functions are wrapped by CPU-time timers
 (``time.process_time``, no profiler): the simulation (``sim_block``: every block of occasions,
 also the extra pass of the simulator summary the first five deployments add), the window
-estimator (``window_estimator``: ``robust_solve_window``), the snapshot solver
+estimator (``window_estimator``: ``robust_solve_window``, and ``solve_window_priors`` where the
+window methods are fitted in one call), the snapshot solver
 (``snapshot_solver``: ``robust_solve``), the filtered-error model of the snapshot chains
 (``error_model``, mostly ``filters.latest_weights``), the chains' latest estimates
 (``latest_estimates``), the bounds (``bounds``: ``position_bounds``) and the preparation
@@ -55,6 +56,8 @@ def main() -> None:
     args = ap.parse_args()
     _timed(simulator._Generator, "block", "sim_block")
     _timed(robust, "robust_solve_window", "window_estimator")
+    if hasattr(pipeline, "solve_window_priors"):  # the window methods fitted in one call
+        _timed(pipeline, "solve_window_priors", "window_estimator")
     _timed(robust, "robust_solve", "snapshot_solver")
     _timed(pipeline, "filtered_error_model", "error_model")
     _timed(filters, "latest_estimates", "latest_estimates")

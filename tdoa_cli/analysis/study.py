@@ -856,12 +856,8 @@ def _finite_stats(x: FloatArray) -> tuple[float, float, float, float]:
     v = x[np.isfinite(x)]
     if v.size == 0:
         return (math.nan,) * 4
-    return (
-        float(v.mean()),
-        float(np.percentile(v, 50.0)),
-        float(np.sqrt(np.mean(v * v))),
-        float(np.percentile(v, 90.0)),
-    )
+    p50, p90 = np.percentile(v, [50.0, 90.0])  # one call: the same order statistics
+    return (float(v.mean()), float(p50), float(np.sqrt(np.mean(v * v))), float(p90))
 
 
 ProgressFn = Callable[[int, int | None], None]

@@ -59,7 +59,6 @@ from tdoa_cli.estimation.lsq import (
     Problem,
     Runner,
     closed_form_start,
-    data_cost,
     evaluate,
     gd_core,
     grid_start,
@@ -457,40 +456,48 @@ def start_signs(receiver_side: ReceiverSide, bounds: Bounds) -> tuple[float, ...
     return (1.0, -1.0)
 
 
-def best_of_starts(
+def best_of_starts_evaluated(
     run: Runner,
     prob: Problem,
     starts: list[FloatArray],
     bounds: Bounds,
     dof: IntArray | None = None,
-) -> tuple[FloatArray, IntArray, IntArray]:
+) -> tuple[FloatArray, IntArray, IntArray, FloatArray, FloatArray]:
     """Iterate from each start ``[B, S]`` and keep, per window, the solution of lowest cost.
 
     Each run includes the restart near a bound. The first start wins ties (:data:`TIE_RTOL`) and, when the
     degrees of freedom ``dof`` ``[B]`` are given, keeps its place unless a later one is better
     by :data:`SIDE_MARGIN_CHI2` (scaled by the first's reduced chi-square where above 1). The
     iteration count and status are those of the run that was kept.
+
+    Returns the solution ``[B, S]``, iterations and status ``[B]``, and the cost ``[B]`` and
+    information ``[B, S, S]`` of :func:`~tdoa_cli.estimation.lsq.evaluate` (``newton=False``:
+    the Gauss-Newton matrix, the Fisher information) at the kept solution with its non-finite
+    entries set to 0: the evaluation that chose between the starts, so the caller need not
+    repeat it (where the solution is finite, the same numbers as evaluating it again).
     """
-    best: tuple[FloatArray, IntArray, IntArray] | None = None
+    best: tuple[FloatArray, IntArray, IntArray, FloatArray, FloatArray] | None = None
     best_cost = np.full(starts[0].shape[0], np.inf)
     margin = np.zeros(starts[0].shape[0])
     for x0 in starts:
         x, iters, status = iterate_with_restart(run, prob, x0, bounds)
-        cost, _, _ = evaluate(np.where(np.isfinite(x), x, 0.0), prob, newton=False)
-        cost = np.where(np.isfinite(x).all(axis=1) & (status != STATUS_FAILED), cost, np.inf)
+        raw, info, _ = evaluate(np.where(np.isfinite(x), x, 0.0), prob, newton=False)
+        cost = np.where(np.isfinite(x).all(axis=1) & (status != STATUS_FAILED), raw, np.inf)
         if best is None:
-            best, best_cost = (x, iters, status), cost
+            best, best_cost = (x, iters, status, raw, info), cost
             if dof is not None:
                 red = np.where(np.isfinite(cost), cost, 0.0) / np.maximum(dof, 1)
                 margin = SIDE_MARGIN_CHI2 * np.maximum(red, 1.0)
             continue
         tol = TIE_RTOL * np.maximum(np.abs(best_cost), 1.0) + margin
         take = cost < best_cost - np.where(np.isfinite(best_cost), tol, 0.0)
-        bx, bi, bs = best
+        bx, bi, bs, br, ba = best
         best = (
             np.where(take[:, None], x, bx),
             np.where(take, iters, bi),
             np.where(take, status, bs),
+            np.where(take, raw, br),
+            np.where(take[:, None, None], info, ba),
         )
         best_cost = np.where(take, cost, best_cost)
     assert best is not None
@@ -545,11 +552,13 @@ def _solve_subset(
 
     n_meas = (p.w[0] > 0).sum(axis=0) if pair else out.n_used[idx]
     dof = n_meas - 3 - (1 if kind == "rstd" else 0)
-    x, iters, status = best_of_starts(run, p, starts, bd, dof)
-    chi2, sw = data_cost(x, p)
+    # the cost of the kept starts is the data cost (no prior for positions) and their
+    # information the Gauss-Newton matrix: not evaluated again (where they are not finite the
+    # fix fails and neither is used)
+    x, iters, status, chi2, info = best_of_starts_evaluated(run, p, starts, bd, dof)
+    sw = np.asarray(p.w.sum(axis=(0, 1)))
     good = np.isfinite(x).all(axis=1) & np.isfinite(chi2) & (status != STATUS_FAILED)
     status = np.where(good, mark_bounded(status, x[:, 2], bd, 10 * tol_m), STATUS_FAILED)
-    _, info, _ = evaluate(np.where(good[:, None], x, 0.0), p, newton=False)
     cov = inv_info(info)
     out.position_m[idx] = np.where(good[:, None], x, np.nan)
     out.covariance_m2[idx] = np.where(good[:, None, None], cov, np.nan)

@@ -47,7 +47,6 @@ from tdoa_cli.estimation.lsq import (
     Problem,
     closed_form_start,
     data_cost,
-    evaluate,
     grid_start,
     lm_core,
     make_bounds,
@@ -57,7 +56,7 @@ from tdoa_cli.estimation.solve import (
     MIN_GNBS,
     MIN_PAIRS,
     anchors_used,
-    best_of_starts,
+    best_of_starts_evaluated,
     check_anchors,
     check_positive_float,
     check_positive_int,
@@ -404,7 +403,9 @@ def _fit(
     Also returns the information ``[B, 6, 6]`` at the solution (zero state where it failed).
     """
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        x, iters, status = best_of_starts(
+        # the information at the kept solution comes with it (not evaluated again; where the
+        # solution is not finite the fit fails and it is not used)
+        x, iters, status, _, info = best_of_starts_evaluated(
             lambda pp, xs, bb: lm_core(pp, xs, bb, max_iter=max_iter, tol_m=tol_m),
             prob,
             starts,
@@ -413,7 +414,6 @@ def _fit(
         )
         ok: BoolArray = np.asarray(np.isfinite(x).all(axis=1), dtype=bool)
         status = np.where(ok, mark_bounded(status, x[:, 2], bounds, 10 * tol_m), STATUS_FAILED)
-        _, info, _ = evaluate(np.where(ok[:, None], x, 0.0), prob, newton=False)
     return x, iters, status, info
 
 
