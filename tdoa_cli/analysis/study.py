@@ -43,8 +43,11 @@ Design (``docs/results.md`` documents it for users)
   height constraint cannot bind (:data:`LOCAL_BOUND_SIGMAS`) enter a bound row and
   ``norm_rmse``; the bound rows' ``n_runs`` says how many (the same for every K).
 
-Cost: the solver takes one deployment per call, so the loops are scenarios x deployments x K x
-methods, each call vectorised over that deployment's windows. Memory: one deployment's windows
+Cost: the solvers take one deployment per call: per deployment, the windows of every scenario
+and of the window lengths of a group (:func:`window_length_groups`, two groups by default) form
+one batch; the snapshot fixes of both groups come from one solver call, the window methods of a
+small batch from one fit (:data:`MERGE_WINDOW_VALUES`), and the simulator computes the channel
+of the kept windows only (``docs/benchmarks.md``, issue 17). Memory: one deployment's windows
 at a time, plus one float per run, method and K, and the bootstrap weights per resampling unit
 (``[n_boot, deployments]`` for the cluster bootstrap, :class:`_Replicates`).
 """
