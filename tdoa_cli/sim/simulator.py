@@ -592,12 +592,15 @@ class _Generator:
 def _needed(starts: IntArray, k: int, block_start: int) -> BoolArray:
     """Return which occasions of the block at ``block_start`` lie in a window of ``starts``.
 
-    ``starts`` are the first occasions of the kept windows, each ``k`` occasions long; the
-    result is ``[BLOCK_OCCASIONS]``.
+    ``starts`` are the first occasions of the kept windows (sorted), each ``k`` occasions long;
+    the result is ``[BLOCK_OCCASIONS]``.
     """
     m = BLOCK_OCCASIONS
-    lo = np.clip(starts - block_start, 0, m)
-    hi = np.clip(starts + k - block_start, 0, m)
+    # only the windows that overlap the block (``starts`` is sorted)
+    i0, i1 = np.searchsorted(starts, [block_start - k + 1, block_start + m])
+    near = starts[i0:i1]
+    lo = np.clip(near - block_start, 0, m)
+    hi = np.clip(near + k - block_start, 0, m)
     delta = np.zeros(m + 1, dtype=np.int64)
     np.add.at(delta, lo, 1)
     np.add.at(delta, hi, -1)
@@ -685,7 +688,7 @@ class Simulation:
 
         ``every`` > 1 yields only the first window of every ``every`` (windows ``0, every,
         2 every, ...``; ``chunk_windows`` still counts all windows, so a batch holds
-        ``ceil(chunk_windows / every)`` of them when ``every`` divides ``chunk_windows``): the
+        ``chunk_windows / every`` of them when ``every`` divides ``chunk_windows``): the
         same arrays as taking those windows from the full batches, at less cost, since the
         occasions no kept window uses are simulated for their random draws only
         (:meth:`_Generator.block`).
