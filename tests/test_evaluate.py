@@ -104,6 +104,47 @@ def test_paired_runs_match_the_pipeline_on_the_same_windows(small_result):
             np.testing.assert_allclose(got, base.errors["err_3d_m"], rtol=0, atol=1e-9)
 
 
+def test_window_length_groups_depend_on_each_k_alone():
+    """Short window lengths share a call on windows cut to SHORT_CUT_K instances, the others a
+    call on every simulated instance; the call of a k does not depend on the other ks."""
+    cut = ev.SHORT_CUT_K
+    assert ev.window_length_groups(tuple(range(2, 16)), 15) == [
+        (cut, list(range(2, cut + 1))),
+        (15, list(range(cut + 1, 16))),
+    ]
+    assert ev.window_length_groups((2, 3), 15) == [(cut, [2, 3])]
+    assert ev.window_length_groups((9, 20), 20) == [(20, [9, 20])]
+    for ks in ((2, 3, 12), (3, 5), (3, 14, 15)):
+        groups = ev.window_length_groups(ks, 15)
+        assert sorted(k for _, g in groups for k in g) == list(ks)
+        assert all(max(g) <= c and (c == cut) == (max(g) <= cut) for c, g in groups)
+
+
+def test_runs_of_both_window_length_groups_match_the_pipeline():
+    """K = 3 (the short call, cut windows) and K = 11 (the full call) give the fixes of the
+    pipeline on the windows cut to k, for a snapshot chain, the window estimator and the bounds'
+    windows (sub-nanometre: only the summation order may differ)."""
+    cfg = small_config(
+        ks=(3, 11),
+        methods=(ev.parse_method("savgol"), ev.parse_method("window-ls")),
+        runs=6,
+        deployments=1,
+        n_boot=0,
+    )
+    assert [c for c, _ in ev.window_length_groups(cfg.ks, cfg.sim_k)] == [ev.SHORT_CUT_K, 15]
+    res = ev.run_study(cfg)
+    pc = PipelineConfig()
+    sim = Simulation(ev.sim_config(cfg, SC30, 0))
+    full = next(iter(sim.batches(sim.n_windows)))
+    full = full.take(np.arange(0, len(full), cfg.effective_stride))
+    for k in cfg.ks:
+        bk = ev.last_instances(full, k)
+        for meth in (*cfg.methods, ev.Method(BASELINE)):
+            want = run_chain(bk, sim.deployment, meth.chain, pc).errors["err_3d_m"]
+            got = res.errors[(SC30.name, meth.id, k)]
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-9, err_msg=f"{meth.id} k={k}")
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("kind", ["toa", "rstd"])
 def test_masking_leading_instances_equals_cutting_them(kind):
@@ -135,11 +176,14 @@ def test_masking_leading_instances_equals_cutting_them(kind):
 
 @pytest.mark.parametrize("kind", ["toa", "rstd"])
 def test_snapshot_chains_in_one_solver_call_give_each_chains_fixes(kind):
-    """run_snapshot_chains (the study's path: the chains' windows stacked into one solver call)
+    """run_snapshot_chains_of (the study's path: the chains' windows stacked into one solver call)
     gives every chain the statuses of its own run_chain and the same positions up to the
     summation order (sub-nanometre); covariances are NaN when not asked for; a window chain
     is refused."""
-    from tdoa_cli.estimation.pipeline import make_chain, run_snapshot_chains
+    from tdoa_cli.estimation.pipeline import make_chain, run_snapshot_chains_of
+
+    def run_snapshot_chains(batch, dep, chains, pc, prep, **kw):
+        return run_snapshot_chains_of([(batch, prep)], dep, chains, pc, **kw)[0]
 
     cfg = small_config(kind=kind, runs=30, deployments=1, ks=(3,))
     sim = Simulation(ev.sim_config(cfg, SC30, 0))
@@ -165,6 +209,68 @@ def test_snapshot_chains_in_one_solver_call_give_each_chains_fixes(kind):
         assert np.isnan(res_bare.fixes.covariance_m2).all()
     with pytest.raises(ConfigError, match="not a snapshot chain"):
         run_snapshot_chains(batch, dep, [make_chain([], estimator="window")], pc, prep)
+    # several batches of other lengths and sizes (the study's window-length groups), one call
+    parts = [ev.last_instances(batch.take(np.arange(7)), 2), batch]
+    multi = run_snapshot_chains_of([(p, None) for p in parts], dep, chains, pc, covariance=False)
+    assert [len(r) for r in multi] == [len(chains)] * 2
+    for part, results in zip(parts, multi, strict=True):
+        for ch, res in zip(chains, results, strict=True):
+            want = run_chain(part, dep, ch, pc)
+            assert len(res.fixes.status) == len(part)
+            assert np.array_equal(res.fixes.status, want.fixes.status), ch.chain_id
+            np.testing.assert_allclose(
+                res.fixes.position_m, want.fixes.position_m, rtol=0, atol=1e-9
+            )
+    with pytest.raises(ConfigError, match="share kind"):
+        run_snapshot_chains_of(
+            [(batch, None), (replace(batch, kind="pair"), None)], dep, chains, pc
+        )
+
+
+@pytest.mark.parametrize("kind", ["toa", "rstd"])
+def test_window_chains_in_one_call_give_each_chains_fixes(kind):
+    """run_window_chains (the study's path for its window methods: the windows once per
+    velocity prior in one fit) gives every chain the statuses, iterations and, up to the
+    summation order, the positions and covariances of its own run_chain; a robust chain runs
+    on its own; a snapshot chain is refused."""
+    from tdoa_cli.estimation.pipeline import make_chain, run_window_chains
+
+    cfg = small_config(kind=kind, runs=40, deployments=1, ks=(5,))
+    sim = Simulation(ev.sim_config(cfg, SC30, 0))
+    batch = ev.mask_leading_instances(next(iter(sim.batches(sim.n_windows))), 4)
+    dep = sim.deployment
+    pc = PipelineConfig()
+    win = make_chain([], estimator="window")
+    chains = [
+        (win, pc),
+        (win, replace(pc, velocity_prior_sigma_mps=(30.0, 3.0))),
+        (win, replace(pc, velocity_prior_sigma_mps=(5.0, 0.5))),
+        (win, replace(pc, robust="huber")),
+    ]
+    prep = prepare(batch, dep, pc)
+    for covariance in (True, False):
+        got = run_window_chains(batch, dep, chains, prep, covariance=covariance)
+        assert len(got) == len(chains)
+        for (ch, c), res in zip(chains, got, strict=True):
+            want = run_chain(batch, dep, ch, c, prep, covariance=covariance)
+            assert np.array_equal(res.fixes.status, want.fixes.status)
+            assert np.array_equal(res.fixes.iterations, want.fixes.iterations)
+            np.testing.assert_allclose(
+                res.fixes.position_m, want.fixes.position_m, rtol=0, atol=1e-9
+            )
+            np.testing.assert_allclose(
+                res.fixes.velocity_mps, want.fixes.velocity_mps, rtol=1e-9, atol=1e-9
+            )
+            np.testing.assert_allclose(
+                res.fixes.covariance_m2, want.fixes.covariance_m2, rtol=1e-8, atol=1e-12
+            )
+            np.testing.assert_allclose(
+                res.errors["err_3d_m"], want.errors["err_3d_m"], rtol=0, atol=1e-9
+            )
+    # the priors make a difference (the test is not comparing a chain with itself)
+    assert not np.allclose(got[0].fixes.position_m, got[2].fixes.position_m, equal_nan=True)
+    with pytest.raises(ConfigError, match="not a window chain"):
+        run_window_chains(batch, dep, [(BASELINE, pc)], prep)
 
 
 def test_concat_batches():

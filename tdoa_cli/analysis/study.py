@@ -7,7 +7,7 @@ One library call, :func:`run_study`, does it all; ``tdoa evaluate`` parses optio
 renders the :class:`StudyResult`. Nothing here re-implements the science: windows come from
 :class:`tdoa_cli.sim.simulator.Simulation`, every method runs through
 :func:`tdoa_cli.estimation.pipeline.run_chain` (the code path of ``tdoa denoise``; the snapshot
-chains through :func:`~tdoa_cli.estimation.pipeline.run_snapshot_chains`, the same steps with
+chains through :func:`~tdoa_cli.estimation.pipeline.run_snapshot_chains_of`, the same steps with
 one solver call for all of them), bounds come
 from :mod:`tdoa_cli.estimation.bounds`.
 
@@ -43,8 +43,11 @@ Design (``docs/results.md`` documents it for users)
   height constraint cannot bind (:data:`LOCAL_BOUND_SIGMAS`) enter a bound row and
   ``norm_rmse``; the bound rows' ``n_runs`` says how many (the same for every K).
 
-Cost: the solver takes one deployment per call, so the loops are scenarios x deployments x K x
-methods, each call vectorised over that deployment's windows. Memory: one deployment's windows
+Cost: the solvers take one deployment per call: per deployment, the windows of every scenario
+and of the window lengths of a group (:func:`window_length_groups`, two groups by default) form
+one batch; the snapshot fixes of both groups come from one solver call, the window methods of a
+small batch from one fit (:data:`MERGE_WINDOW_VALUES`), and the simulator computes the channel
+of the kept windows only (``docs/benchmarks.md``, issue 17). Memory: one deployment's windows
 at a time, plus one float per run, method and K, and the bootstrap weights per resampling unit
 (``[n_boot, deployments]`` for the cluster bootstrap, :class:`_Replicates`).
 """
@@ -80,12 +83,15 @@ from tdoa_cli.estimation.pipeline import (
     BASELINE_ID,
     WINDOW_CHAIN_ID,
     Chain,
+    ChainResult,
     PipelineConfig,
+    Prepared,
     make_chain,
     position_bounds,
     prepare,
     run_chain,
-    run_snapshot_chains,
+    run_snapshot_chains_of,
+    run_window_chains,
 )
 from tdoa_cli.estimation.solve import height_limits
 from tdoa_cli.estimation.window import SUGGESTED_VELOCITY_PRIOR_SIGMA_MPS
@@ -853,12 +859,8 @@ def _finite_stats(x: FloatArray) -> tuple[float, float, float, float]:
     v = x[np.isfinite(x)]
     if v.size == 0:
         return (math.nan,) * 4
-    return (
-        float(v.mean()),
-        float(np.percentile(v, 50.0)),
-        float(np.sqrt(np.mean(v * v))),
-        float(np.percentile(v, 90.0)),
-    )
+    p50, p90 = np.percentile(v, [50.0, 90.0])  # one call: the same order statistics
+    return (float(v.mean()), float(p50), float(np.sqrt(np.mean(v * v))), float(p90))
 
 
 ProgressFn = Callable[[int, int | None], None]
@@ -897,13 +899,47 @@ def _same_deployment(a: Deployment, b: Deployment) -> bool:
     return all(eq(getattr(a, f.name), getattr(b, f.name)) for f in fields(a))
 
 
+#: Window lengths up to this many instances run on windows cut to it (one pipeline call), the
+#: longer ones on the simulated windows (a second call); see :func:`window_length_groups`.
+SHORT_CUT_K: int = 7
+
+
+def window_length_groups(ks: Sequence[int], sim_k: int) -> list[tuple[int, list[int]]]:
+    """Return the pipeline calls of a deployment: ``(instances kept, window lengths)`` each.
+
+    Window lengths up to :data:`SHORT_CUT_K` share one call on windows cut to their last
+    :data:`SHORT_CUT_K` instances, the others one call on all ``sim_k`` simulated instances; in
+    each call a length ``k`` masks the leading instances it does not use
+    (:func:`mask_leading_instances`). Which call a ``k`` is in depends on ``k`` alone, not on the
+    other lengths listed. Two calls instead of one: 23 % fewer instance slots for the default
+    2..15 (162 instead of 210 per window and scenario), more calls cost more than they save
+    (each call has a fixed cost, mostly the solvers' last iterations on a few windows; measured
+    in ``docs/benchmarks.md``).
+    """
+    short = [k for k in ks if k <= SHORT_CUT_K]
+    rest = [k for k in ks if k > SHORT_CUT_K]
+    out = [(SHORT_CUT_K, short)] if short else []
+    return [*out, (sim_k, rest)] if rest else out
+
+
+#: The window-estimator methods of a batch are fitted in one call
+#: (:func:`tdoa_cli.estimation.pipeline.run_window_chains`) when their windows' values (methods x
+#: windows x instances x gNBs) are at most this many: the call's fixed cost is then paid once;
+#: larger stacked arrays cost more per value than that saves (measured in docs/benchmarks.md;
+#: the default study's short window lengths are fitted together, 40 320 values, the long ones
+#: apart, 2 x 57 600).
+MERGE_WINDOW_VALUES = 65536
+
+
 def _run_deployment(cfg: StudyConfig, index: int) -> _DeploymentErrors:
     """Run deployment ``index`` of every scenario.
 
     Simulate each scenario's windows once (``K = sim_k``), and run the baseline, every method and
     the bounds on all of them at once: the windows of every scenario sharing the gNB layout (all,
-    unless the layout depended on the scenario) and every ``k`` (:func:`mask_leading_instances`)
-    form one batch per pipeline call, in chunks of at most :data:`CHUNK_WINDOWS` windows.
+    unless the layout depended on the scenario) and every ``k`` of a group of
+    :func:`window_length_groups` (cut to the group's instances, :func:`last_instances`, and
+    masked to ``k``, :func:`mask_leading_instances`) form one batch per pipeline call, in
+    chunks of at most :data:`CHUNK_WINDOWS` windows.
     """
     all_methods = _unique_methods(cfg.methods)
     method_pc = _method_pipelines(cfg, all_methods)
@@ -929,26 +965,36 @@ def _run_deployment(cfg: StudyConfig, index: int) -> _DeploymentErrors:
         for mid in ids:
             for k in cfg.ks:
                 err[(sc.name, mid, k)] = (np.full(m, np.nan), np.full(m, np.nan))
+    k_groups = window_length_groups(cfg.ks, cfg.sim_k)
     for g in groups:
         dep = sims[g[0]].deployment
         chunk = max(1, CHUNK_WINDOWS // (len(g) * len(cfg.ks)))
-        streams = [sims[i].batches(chunk_windows=chunk * stride) for i in g]
+        # the flight methods need every window; the others only the kept ones, which the
+        # simulator then yields alone (the same arrays, the unused occasions not computed)
+        every = 1 if flight_methods else stride
+        streams = [sims[i].batches(chunk_windows=chunk * stride, every=every) for i in g]
         at = 0
         flights: list[list[WindowBatch]] = [[] for _ in g]
         for parts in zip(*streams, strict=True):
             if flight_methods:
                 for fl, p in zip(flights, parts, strict=True):
                     fl.append(p)
-            took = [p.take(np.arange(0, len(p), stride)) for p in parts]
+            took = [p.take(np.arange(0, len(p), stride)) for p in parts] if every == 1 else parts
             n_c = len(took[0])
-            pieces = [(cfg.scenarios[i].name, k) for i in g for k in cfg.ks]
-            big = concat_batches([mask_leading_instances(t, k) for t in took for k in cfg.ks])
-            out = _run_batch(cfg, methods, method_pc, pc, big, dep)
-            for mid, (e3, eh) in out.items():
-                for j, (name, k) in enumerate(pieces):
-                    sl = slice(j * n_c, (j + 1) * n_c)
-                    err[(name, mid, k)][0][at : at + n_c] = e3[sl]
-                    err[(name, mid, k)][1][at : at + n_c] = eh[sl]
+            bigs = [
+                concat_batches(
+                    [mask_leading_instances(last_instances(t, cut), k) for t in took for k in group]
+                )
+                for cut, group in k_groups
+            ]
+            outs = _run_batches(cfg, methods, method_pc, pc, bigs, dep)
+            for (_, group), out in zip(k_groups, outs, strict=True):
+                pieces = [(cfg.scenarios[i].name, k) for i in g for k in group]
+                for mid, (e3, eh) in out.items():
+                    for j, (name, k) in enumerate(pieces):
+                        sl = slice(j * n_c, (j + 1) * n_c)
+                        err[(name, mid, k)][0][at : at + n_c] = e3[sl]
+                        err[(name, mid, k)][1][at : at + n_c] = eh[sl]
             at += n_c
         assert at == m
         for i, fl in zip(g, flights, strict=True):
@@ -974,28 +1020,60 @@ def _run_deployment(cfg: StudyConfig, index: int) -> _DeploymentErrors:
     return _DeploymentErrors(index, err, summ)
 
 
-def _run_batch(
+def _run_batches(
+    cfg: StudyConfig,
+    methods: Sequence[Method],
+    method_pc: Mapping[str, PipelineConfig],
+    pc: PipelineConfig,
+    batches: Sequence[WindowBatch],
+    dep: Deployment,
+) -> list[dict[str, tuple[FloatArray, FloatArray]]]:
+    """Baseline, methods and bounds on each batch: ``id -> (err_3d_m, err_h_m)`` (bounds: PEBs).
+
+    The batches are one deployment's windows cut to different lengths
+    (:func:`window_length_groups`); the snapshot fixes of all of them (the baseline and the
+    snapshot methods of the study's own configuration) come from one solver call.
+    """
+    with warnings.catch_warnings():
+        # RSTD instances with no valid neighbour (the masked ones) make prepare() take the
+        # median of an empty set; the value is never used (the instance is not valid).
+        warnings.filterwarnings("ignore", "All-NaN slice", RuntimeWarning)
+        preps = [prepare(batch, dep, pc) for batch in batches]
+    # the study uses the positions only: no covariances (the same positions, less work)
+    shared = [m for m in methods if m.chain.estimator == "snapshot" and method_pc[m.id] is pc]
+    snaps = run_snapshot_chains_of(
+        list(zip(batches, preps, strict=True)),
+        dep,
+        [BASELINE, *(m.chain for m in shared)],
+        pc,
+        covariance=False,
+    )
+    return [
+        _batch_errors(cfg, methods, method_pc, pc, batch, dep, prep, snap, shared)
+        for batch, prep, snap in zip(batches, preps, snaps, strict=True)
+    ]
+
+
+def _batch_errors(
     cfg: StudyConfig,
     methods: Sequence[Method],
     method_pc: Mapping[str, PipelineConfig],
     pc: PipelineConfig,
     batch: WindowBatch,
     dep: Deployment,
+    prep: Prepared,
+    snap: Sequence[ChainResult],
+    shared: Sequence[Method],
 ) -> dict[str, tuple[FloatArray, FloatArray]]:
-    """Baseline, methods and bounds on one batch: ``id -> (err_3d_m, err_h_m)`` (bounds: PEBs)."""
-    with warnings.catch_warnings():
-        # RSTD instances with no valid neighbour (the masked ones) make prepare() take the
-        # median of an empty set; the value is never used (the instance is not valid).
-        warnings.filterwarnings("ignore", "All-NaN slice", RuntimeWarning)
-        prep = prepare(batch, dep, pc)
+    """Return the errors of one batch, given the fixes ``snap`` of the baseline and ``shared``."""
     out: dict[str, tuple[FloatArray, FloatArray]] = {}
-    # the study uses the positions only: no covariances (the same positions, less work); the
-    # baseline and the snapshot methods of the study's own configuration share one solver call
-    shared = [m for m in methods if m.chain.estimator == "snapshot" and method_pc[m.id] is pc]
-    snap = run_snapshot_chains(
-        batch, dep, [BASELINE, *(m.chain for m in shared)], pc, prep, covariance=False
-    )
     results = {BASELINE_ID: snap[0], **{m.id: r for m, r in zip(shared, snap[1:], strict=True)}}
+    wins = [m for m in methods if m.chain.estimator == "window"]
+    if len(wins) > 1 and len(wins) * batch.valid.size <= MERGE_WINDOW_VALUES:
+        fits = run_window_chains(
+            batch, dep, [(m.chain, method_pc[m.id]) for m in wins], prep, covariance=False
+        )
+        results.update({m.id: r for m, r in zip(wins, fits, strict=True)})
     for mid in (BASELINE_ID, *(m.id for m in methods)):
         res = results.get(mid)
         if res is None:

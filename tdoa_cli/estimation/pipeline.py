@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 
 from tdoa_cli.errors import ConfigError
 from tdoa_cli.estimation import bounds, filters, robust, solve
+from tdoa_cli.estimation.window import fixes_rows, solve_window_priors
 from tdoa_cli.model.batch import (
     RECEIVER_SIDES,
     Deployment,
@@ -690,7 +691,7 @@ def run_chain(
         denoised = np.full((b, n), np.nan)
     else:
         inputs = _snapshot_inputs(batch, dep, chain, cfg, prep, covariance)
-        fixes = _snapshot_solve(batch, dep, cfg, prep, [inputs])
+        fixes = _snapshot_solve(dep, cfg, [(batch, prep, [inputs])])
         return _snapshot_result(batch, dep, chain, inputs, fixes, covariance)
     if not covariance:
         fixes.covariance_m2 = np.full_like(fixes.covariance_m2, np.nan)
@@ -700,39 +701,138 @@ def run_chain(
     return ChainResult(chain, fixes, denoised, errors)
 
 
-def run_snapshot_chains(
+def run_window_chains(
     batch: WindowBatch,
     dep: Deployment,
-    chains: Sequence[Chain],
-    cfg: PipelineConfig,
+    chains: Sequence[tuple[Chain, PipelineConfig]],
     prepared: Prepared | None = None,
     *,
     covariance: bool = True,
 ) -> list[ChainResult]:
-    """Return :func:`run_chain` of each snapshot chain of ``chains`` on ``batch``.
+    """Return :func:`run_chain` of each window-estimator chain, with its configuration, on ``batch``.
 
-    The chains' filters and error models run one by one; their fixes come from one solver call
-    over every chain's windows (``len(chains) x B`` windows), so the solver's fixed cost per
-    call and per iteration (most iterations run on a few unconverged windows) is paid once.
-    Every window is solved on its own, as in :func:`run_chain`; the only difference can be in
-    the last bit of a position, where numpy's summation order depends on the batch's shape.
-    Raises :class:`ConfigError` for a chain that is not a snapshot estimator.
+    Chains whose configurations differ only in the velocity prior (the study's ``window-ls``
+    with and without one) are fitted in one call of
+    :func:`~tdoa_cli.estimation.window.solve_window_priors` (the windows once per prior), so
+    the fit's fixed cost per call and per iteration is paid once; each window is fitted on its
+    own, the same as by :func:`run_chain` up to the last bit of a position (numpy's summation
+    order depends on the batch's shape). The others (a robust fit, another configuration, the
+    TOA clock bias) go through :func:`run_chain` one by one. ``prepared`` must be
+    :func:`prepare` of the first chain's configuration (the velocity prior is not used there).
+    Raises :class:`ConfigError` for a chain that is not a window estimator.
+    """
+    for chain, _ in chains:
+        if chain.estimator != "window":
+            raise ConfigError(f"{chain.chain_id}: not a window chain ({chain.estimator})")
+    if not chains:
+        return []
+    cfg0 = chains[0][1]
+    prep = prepared if prepared is not None else prepare(batch, dep, cfg0)
+    base = replace(cfg0, velocity_prior_sigma_mps=None)
+    together = [
+        i
+        for i, (_, cfg) in enumerate(chains)
+        if replace(cfg, velocity_prior_sigma_mps=None) == base
+        and cfg.robust == "none"
+        and not (cfg.clock_bias and batch.kind == "toa")
+    ]
+    out: list[ChainResult | None] = [None] * len(chains)
+    if len(together) > 1:
+        anchors, extra = column_anchors(batch, dep)
+        fixes = solve_window_priors(
+            anchors,
+            prep.meas_m,
+            prep.var_m2,
+            prep.valid,
+            prep.t_s,
+            kind=batch.kind,
+            priors=[chains[i][1].velocity_prior_sigma_mps for i in together],
+            ref=batch.ref,
+            max_speed_mps=base.max_speed_mps,
+            **base.geometry_kwargs(dep),
+            **extra,
+        )
+        for i, fx in zip(together, fixes, strict=True):
+            chain, cfg = chains[i]
+            out[i] = _window_result(batch, dep, chain, cfg, prep, fx, covariance)
+    for i, (chain, cfg) in enumerate(chains):
+        if out[i] is None:
+            out[i] = run_chain(batch, dep, chain, cfg, prep, covariance=covariance)
+    return [r for r in out if r is not None]
+
+
+def _window_result(
+    batch: WindowBatch,
+    dep: Deployment,
+    chain: Chain,
+    cfg: PipelineConfig,
+    prep: Prepared,
+    fixes: Fixes,
+    covariance: bool,
+) -> ChainResult:
+    """Return the :class:`ChainResult` of a window chain from its fixes (as :func:`run_chain`)."""
+    if prep.rtd_var_m2 is not None and covariance:
+        fixes.covariance_m2 = _with_window_offsets(batch, dep, cfg, prep, fixes)
+    if not covariance:
+        fixes.covariance_m2 = np.full_like(fixes.covariance_m2, np.nan)
+    errors = None
+    if batch.truth_pos_m is not None:
+        errors = position_errors(fixes.position_m, batch.truth_pos_m[:, -1, :])
+    return ChainResult(chain, fixes, np.full(batch.shape[::2], np.nan), errors)
+
+
+def run_snapshot_chains_of(
+    parts: Sequence[tuple[WindowBatch, Prepared | None]],
+    dep: Deployment,
+    chains: Sequence[Chain],
+    cfg: PipelineConfig,
+    *,
+    covariance: bool = True,
+) -> list[list[ChainResult]]:
+    """Return :func:`run_chain` of each snapshot chain of ``chains`` on each batch of ``parts``.
+
+    ``parts``: ``(batch, prepared or None)``; the result is ``[part][chain]``. The chains'
+    filters and error models run one by one; their fixes come from one solver call over every
+    part's and chain's windows (part after part, chain after chain), so the solver's fixed cost
+    per call and per iteration (most iterations run on a few unconverged windows) is paid once.
+    The batches may differ in their number of windows and instances (the study's window lengths
+    cut to different lengths), not in kind or columns: a snapshot fix uses each chain's latest
+    estimates ``[B, N]`` only. Every window is solved on its own, as in :func:`run_chain`; the
+    only difference can be in the last bit of a position, where numpy's summation order depends
+    on the batch's shape. Raises :class:`ConfigError` for a chain that is not a snapshot
+    estimator.
     """
     for chain in chains:
         if chain.estimator != "snapshot":
             raise ConfigError(f"{chain.chain_id}: not a snapshot chain ({chain.estimator})")
-    prep = prepared if prepared is not None else prepare(batch, dep, cfg)
-    inputs = [_snapshot_inputs(batch, dep, chain, cfg, prep, covariance) for chain in chains]
-    if not inputs:
-        return []
-    fixes = _snapshot_solve(batch, dep, cfg, prep, inputs)
-    b = len(batch)
-    return [
-        _snapshot_result(
-            batch, dep, chain, inp, _fixes_rows(fixes, slice(i * b, (i + 1) * b)), covariance
-        )
-        for i, (chain, inp) in enumerate(zip(chains, inputs, strict=True))
+    if not chains or not parts:
+        return [[] for _ in parts]
+    first = parts[0][0]
+    for batch, _ in parts:
+        if batch.kind != first.kind or batch.shape[2] != first.shape[2]:
+            raise ConfigError("run_snapshot_chains_of: the batches must share kind and columns")
+        if batch.kind == "pair" and not all(
+            np.array_equal(x, y) for x, y in zip(batch.pair_cols, first.pair_cols, strict=True)
+        ):
+            raise ConfigError("run_snapshot_chains_of: the batches must share their pair columns")
+    preps = [p if p is not None else prepare(b, dep, cfg) for b, p in parts]
+    inputs = [
+        [_snapshot_inputs(b, dep, chain, cfg, prep, covariance) for chain in chains]
+        for (b, _), prep in zip(parts, preps, strict=True)
     ]
+    groups = [(b, prep, inp) for (b, _), prep, inp in zip(parts, preps, inputs, strict=True)]
+    fixes = _snapshot_solve(dep, cfg, groups)
+    out: list[list[ChainResult]] = []
+    at = 0
+    for b, _, inp in groups:
+        n = len(b)
+        res = []
+        for chain, ci in zip(chains, inp, strict=True):
+            rows = fixes_rows(fixes, slice(at, at + n))
+            res.append(_snapshot_result(b, dep, chain, ci, rows, covariance))
+            at += n
+        out.append(res)
+    return out
 
 
 @dataclass
@@ -773,31 +873,38 @@ def _snapshot_inputs(
 
 
 def _snapshot_solve(
-    batch: WindowBatch,
     dep: Deployment,
     cfg: PipelineConfig,
-    prep: Prepared,
-    inputs: Sequence[_SnapshotInputs],
+    groups: Sequence[tuple[WindowBatch, Prepared, Sequence[_SnapshotInputs]]],
 ) -> Fixes:
-    """Solve the snapshot fixes of every chain's inputs in one call (chain after chain)."""
-    anchors, extra = column_anchors(batch, dep)
-    c, b = len(inputs), len(batch)
-    if c == 1:
-        inp = inputs[0]
+    """Solve the snapshot fixes of every chain's inputs in one call.
+
+    ``groups``: ``(batch, prepared, inputs of each chain)``, solved batch after batch, chain
+    after chain; the batches share kind and columns.
+    """
+    anchors, extra = column_anchors(groups[0][0], dep)
+    if len(groups) == 1 and len(groups[0][2]) == 1:
+        batch, prep, (inp,) = groups[0]
         meas, var, ok = np.where(inp.ok, inp.denoised, np.nan), inp.weight_var_m2, inp.ok
         scale_known, ref = prep.scale_known, batch.ref
     else:
-        meas = np.concatenate([np.where(i.ok, i.denoised, np.nan) for i in inputs])
-        var = np.concatenate([i.weight_var_m2 for i in inputs])
-        ok = np.concatenate([i.ok for i in inputs])
-        scale_known = np.tile(np.broadcast_to(np.asarray(prep.scale_known, dtype=bool), (b,)), c)
-        ref = np.tile(batch.ref, c)
+        every = [(batch, prep, i) for batch, prep, inputs in groups for i in inputs]
+        meas = np.concatenate([np.where(i.ok, i.denoised, np.nan) for _, _, i in every])
+        var = np.concatenate([i.weight_var_m2 for _, _, i in every])
+        ok = np.concatenate([i.ok for _, _, i in every])
+        scale_known = np.concatenate(
+            [
+                np.broadcast_to(np.asarray(prep.scale_known, dtype=bool), (len(batch),))
+                for batch, prep, _ in every
+            ]
+        )
+        ref = np.concatenate([batch.ref for batch, _, _ in every])
     return robust.robust_solve(
         anchors,
         meas,
         var,
         ok,
-        kind=batch.kind,
+        kind=groups[0][0].kind,
         robust=cfg.robust,
         scale_known=scale_known,
         ref=ref,
@@ -805,20 +912,6 @@ def _snapshot_solve(
         **cfg.geometry_kwargs(dep),
         **_solve_kwargs(cfg),
         **extra,
-    )
-
-
-def _fixes_rows(fixes: Fixes, rows: slice) -> Fixes:
-    """Return the fixes of the windows ``rows`` (copies)."""
-    return Fixes(
-        position_m=fixes.position_m[rows].copy(),
-        covariance_m2=fixes.covariance_m2[rows].copy(),
-        residual_rms_m=fixes.residual_rms_m[rows].copy(),
-        iterations=fixes.iterations[rows].copy(),
-        status=fixes.status[rows].copy(),
-        n_used=fixes.n_used[rows].copy(),
-        velocity_mps=None if fixes.velocity_mps is None else fixes.velocity_mps[rows].copy(),
-        excluded=None if fixes.excluded is None else fixes.excluded[rows].copy(),
     )
 
 
