@@ -54,8 +54,9 @@ __all__ = [
 
 
 #: element steps of :func:`_first_order_loop` a process runs before it imports ``scipy.signal``
-#: (about 0.3 s of loop against the import's 1 s; the two give the same bits)
-LOOP_BUDGET_STEPS = 2_000_000
+#: (about 0.7 s of loop at 0.14 us a step, against the import's 1 s; the two give the same
+#: bits). A worker of the default ``tdoa evaluate`` runs about 2.5 million.
+LOOP_BUDGET_STEPS = 5_000_000
 #: element steps this process ran through the loop so far
 _LOOP_STEPS = [0]
 
