@@ -244,6 +244,66 @@ _IX13 = (np.ix_(_I13[0], _I13[0]), np.ix_(_I13[1], _I13[1]))
 _EYE7 = np.eye(7)
 
 
+def _affine_selection(anchors_m: FloatArray) -> FloatArray:
+    """``S`` [3N,13] with ``S x = [p_x - a_x, p_y - a_y, p_z - a_z]`` (each [N]) of the joint state.
+
+    ``x`` is the fast path's 13-state (:data:`_I13`) with 1 in its dummy entry 3; ``p`` its
+    track position, ``a`` [N,3] the anchor of each column.
+    """
+    n = anchors_m.shape[0]
+    sel = np.zeros((3 * n, 13))
+    for c in range(3):
+        sel[c * n : (c + 1) * n, c] = 1.0
+        sel[c * n : (c + 1) * n, 3] = -anchors_m[:, c]
+    return sel
+
+
+class _FastBuffers:
+    """The preallocated arrays of the fast path (:meth:`Tracker._fast`) for ``N`` columns.
+
+    The joint state is ``x`` [13] and ``P`` [13,13], twice: the step predicts into the other
+    pair and keeps it only when it goes through. Every operation writes into an array allocated
+    here (``out=``), through views made once, and every product's operands are C-contiguous or
+    transposes of such (NumPy copies other strided operands first, ~1 us a call).
+    """
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.xs = (np.zeros(13), np.zeros(13))
+        self.ps = (np.zeros((13, 13)), np.zeros((13, 13)))
+        self.cur = 0
+        #: per state: ``P[:7, :]`` (contiguous) and ``P[:, :7]``
+        self.rows = tuple(p[:7] for p in self.ps)
+        self.cols = tuple(p[:, :7] for p in self.ps)
+        self.fp = np.empty((13, 13))  # F P
+        self.d = np.empty(3 * n)  # p - a per coordinate, [3N]
+        self.d3 = self.d.reshape(3, n)
+        self.dx, self.dy, self.dz = self.d[:n], self.d[n : 2 * n], self.d[2 * n :]
+        self.db = np.empty(3 * n)  # pair: p - b
+        self.db3 = self.db.reshape(3, n)
+        self.dbx, self.dby, self.dbz = self.db[:n], self.db[n : 2 * n], self.db[2 * n :]
+        self.r = np.empty(n)
+        self.rb = np.empty(n)
+        self.c = np.empty(n)
+        self.nu = np.empty(n)
+        self.nu2 = np.empty(n)
+        self.u3 = np.empty((3, n))  # pair / rstd: unit vectors
+        # [sqrt(w) H | sqrt(w) nu | 0 0 0]^T, [7,N]: its rows 0..2 times its transpose are the
+        # rows [Y | b | 0] of the 7 x 7 information of the joint position block
+        self.gt = np.zeros((7, n))
+        self.h3 = self.gt[:3]
+        self.nus = self.gt[3]
+        self.s = np.empty(7)
+        self.bp = np.empty((7, 13))  # B P[:7, :], then + [I | 0]; its [:, :7] is I + B P77
+        self.bp7 = self.bp[:, :7]
+        self.t = np.empty((13, 7))
+        self.t3 = self.t[:, 3]
+        self.u = np.empty((13, 13))
+
+
+_EYE7_13 = np.eye(7, 13)
+
+
 def _solve_np(a: FloatArray, b: FloatArray) -> FloatArray:
     return np.asarray(np.linalg.solve(a, b), dtype=np.float64)
 
@@ -290,6 +350,10 @@ class _Linear:
         self.b4: FloatArray | None = None
         if self.col_b is not None:
             self.b4 = np.concatenate([self.col_b, np.zeros((n, 1))], axis=1).ravel()
+        # the fast path's (Tracker._fast) differences to the anchors as one product with the
+        # joint 13-state, whose dummy entry 3 holds 1: row c * N + n gives p_c - a_nc
+        self.sel_a = _affine_selection(self.col_a)
+        self.sel_b = None if self.col_b is None else _affine_selection(self.col_b)
 
     def one(self, x: FloatArray, meas: FloatArray, ref: int) -> FloatArray:
         """``[H | nu]`` ``[N,4]`` of every column at the position of the state ``x`` [6].
@@ -445,6 +509,7 @@ class Tracker:
         #: the joint 13-state ``(x, P)`` of the one-mode fast path while it is current (then
         #: ``xa``, ``Pa`` are stale; :meth:`_sync` writes them back)
         self._j13: tuple[FloatArray, FloatArray] | None = None
+        self._fb: _FastBuffers | None = None
 
     # ------------------------------------------------------------------------------------
     def _init(
@@ -772,14 +837,14 @@ class Tracker:
         t_ns: int,
         t_s: float,
         meas: FloatArray,
-        w4: FloatArray,
-        gthr: FloatArray,
+        sw: FloatArray,
+        gts: FloatArray,
         n_use: int,
         ref: int,
         ref_var: float,
         wsum: float,
-        w: FloatArray,
-        blk7: FloatArray,
+        b7: FloatArray,
+        b73: FloatArray,
         has_bound: bool,
     ) -> bool:
         """One instance of the one-mode tracker in the common case, on the joint 13-state.
@@ -789,9 +854,14 @@ class Tracker:
         usable measurements none of which the gate check flags, and a bound already started
         (or none); returns False (nothing changed) otherwise, and :meth:`_step` takes it. The
         track and the bound are one 13 x 13 block-diagonal covariance, so each product is one
-        2-D call (NumPy's stacked products cost ~2.5 us each, a 2-D ``dot`` ~1 us). ``blk7``
-        [7,7]: the bound's ``Y`` in ``[4:7, 4:7]`` (when ``has_bound``), zeros elsewhere; the
-        track's ``[Y | b]`` is written into ``[0:3, 0:4]``.
+        2-D call, and every call writes into the preallocated arrays of :class:`_FastBuffers`
+        (NumPy's per-call overhead, ~0.5-1 us, is nearly all of the cost at this size).
+
+        ``sw`` [N]: ``sqrt(1 / var)`` of each used measurement, 0 for the others; the rows of
+        ``H`` and ``nu`` are whitened by it, so that ``Y | b`` is one product. ``gts``: the gate
+        check's ``chi2 * sdv / var`` (0 where unused) against the whitened ``nu^2``. ``b7``
+        [7,7]: the bound's ``Y`` in ``[4:7, 4:7]`` (when ``has_bound``), zeros elsewhere;
+        ``b73`` its rows ``:3``, into which the track's ``[Y | b | 0]`` is written.
         """
         dt = t_s - self.t_s
         if not (
@@ -802,15 +872,21 @@ class Tracker:
             and (self.b_on or not has_bound)
         ):
             return False
-        j = self._j13
-        if j is None:
-            x = np.zeros(13)
-            p = np.zeros((13, 13))
+        lin = self._lin
+        assert lin is not None
+        fb = self._fb
+        if fb is None or fb.n != lin.n:
+            self._sync()
+            fb = self._fb = _FastBuffers(lin.n)
+        src = fb.cur
+        if self._j13 is None:  # enter the joint state (dummy entry 3 = 1)
+            x0, p0 = fb.xs[src], fb.ps[src]
+            x0.fill(0.0)
+            p0.fill(0.0)
             for s in (0, 1):
-                x[_I13[s]] = self.xa[s]
-                p[_IX13[s]] = self.Pa[s]
-        else:
-            x, p = j
+                x0[_I13[s]] = self.xa[s]
+                p0[_IX13[s]] = self.Pa[s]
+            x0[3] = 1.0
         got = self._fq13.get(dt)
         if got is None:
             f, qu = transition(dt, 1.0)
@@ -819,28 +895,66 @@ class Tracker:
             for s in (0, 1):
                 f13[_IX13[s]] = f
                 q13[_IX13[s]] = self._psd_all[s] * qu
+            f13[3, 3] = 1.0
             got = (f13, np.ascontiguousarray(f13.T), q13)
             if len(self._fq13) < 1024:
                 self._fq13[dt] = got
         f13, f13t, q13 = got
-        x = f13.dot(x)
-        p = f13.dot(p).dot(f13t) + q13
-        assert self._lin is not None
-        g = self._lin.one(x, meas, ref)  # x[3] (the dummy) fills the unused 4th entry
-        nu = g[:, 3]
-        if np.count_nonzero(nu * nu > gthr):  # the gate must look closer: the general path
+        dst = 1 - src
+        x = fb.xs[dst]
+        p = fb.ps[dst]
+        f13.dot(fb.xs[src], out=x)
+        f13.dot(fb.ps[src], out=fb.fp)
+        fb.fp.dot(f13t, out=p)
+        np.add(p, q13, out=p)
+        lin.sel_a.dot(x, out=fb.d)
+        r = fb.r
+        np.hypot(fb.dx, fb.dy, out=r)
+        np.hypot(r, fb.dz, out=r)
+        nu = fb.nu
+        kind = self.kind
+        if kind == "toa":
+            np.subtract(meas, r, out=nu)
+            np.divide(sw, r, out=fb.c)
+            np.multiply(fb.d3, fb.c, out=fb.h3)
+        else:
+            u3 = fb.u3
+            np.divide(fb.d3, r, out=u3)
+            if kind == "pair":
+                assert lin.sel_b is not None
+                lin.sel_b.dot(x, out=fb.db)
+                rb = fb.rb
+                np.hypot(fb.dbx, fb.dby, out=rb)
+                np.hypot(rb, fb.dbz, out=rb)
+                np.subtract(r, rb, out=fb.c)
+                np.divide(fb.db3, rb, out=fb.h3)
+                np.subtract(u3, fb.h3, out=u3)
+            else:
+                np.subtract(r, r.item(ref), out=fb.c)
+                np.subtract(u3, u3[:, ref : ref + 1].copy(), out=u3)
+            np.subtract(meas, fb.c, out=nu)
+            np.multiply(u3, sw, out=fb.h3)
+        nus = fb.nus
+        np.multiply(nu, sw, out=nus)
+        nu2 = fb.nu2
+        np.multiply(nus, nus, out=nu2)
+        np.subtract(nu2, gts, out=nu2)
+        if max(nu2.tolist()) > 0.0:  # the gate must look closer: the general path
             return False
-        info = (g * w4).T.dot(g)
+        fb.h3.dot(fb.gt.T, out=b73)  # [Y | b | 0] of the track
         if ref_var > 0:
-            s = w.dot(g)
-            info -= s[:, None] * (s[None, :] / (1.0 / ref_var + wsum))
-        blk7[:3, :4] = info[:3]
-        a = blk7.dot(p[:7, :7])
-        a += _EYE7
-        z = _solve(a, blk7)
-        t = p[:, :7].dot(z)
-        x += t[:, 3]
-        p -= t.dot(p[:7, :])
+            sv = fb.s
+            fb.gt.dot(sw, out=sv)  # 1^T R_d^-1 [H | nu | 0]
+            b73 -= np.multiply.outer(sv[:3], sv / (1.0 / ref_var + wsum))
+        rows = fb.rows[dst]
+        b7.dot(rows, out=fb.bp)
+        np.add(fb.bp, _EYE7_13, out=fb.bp)
+        z = _solve(fb.bp7, b7)  # (I + B P77)^-1 B
+        t = fb.t
+        fb.cols[dst].dot(z, out=t)
+        np.add(x, fb.t3, out=x)
+        t.dot(rows, out=fb.u)
+        np.subtract(p, fb.u, out=p)
         c = self.counts
         c.instances += 1
         c.measurements += n_use
@@ -855,6 +969,7 @@ class Tracker:
         self.t_s = t_s
         if has_bound:
             self.b_t = t_s
+        fb.cur = dst
         self._j13 = (x, p)
         if not p.item(0) + p.item(14) + p.item(28) <= self._max_var:
             self._sync()
@@ -970,6 +1085,9 @@ class Tracker:
         if fast:
             b7_all = np.zeros((b, k, 7, 7))
             b7_all[:, :, 4:7, 4:7] = blk_all[:, :, 1, :3, :3]
+            b73_all = b7_all[:, :, :3]
+            sw_all = np.sqrt(w_all)
+            gts_all = np.where(use_all, self.gate * sdv_all * w_all, 0.0)
         # windows that end on the fast path: their joint state, unpacked after the loop
         nf = b if fast else 0
         x13s = np.zeros((nf, 13))
@@ -997,22 +1115,22 @@ class Tracker:
                 blk_all[wi],
             )
             w4w = w4_all[wi] if w4_all is not None else None
-            b7w = b7_all[wi] if fast else None
+            if fast:
+                b7w, b73w, sww, gtw = b7_all[wi], b73_all[wi], sw_all[wi], gts_all[wi]
             for i in range(k):
                 if fast:
-                    assert w4w is not None and b7w is not None
                     if self._fast(
                         tw[i],
                         tsw[i],
                         mw[i],
-                        w4w[i],
-                        gw[i],
+                        sww[i],
+                        gtw[i],
                         nu_w[i],
                         r,
                         rv_w[i],
                         ws_w[i],
-                        ww[i],
                         b7w[i],
+                        b73w[i],
                         tok[i],
                     ):
                         got = nu_w[i] if self.active else -1
