@@ -261,44 +261,55 @@ def _affine_selection(anchors_m: FloatArray) -> FloatArray:
 class _FastBuffers:
     """The preallocated arrays of the fast path (:meth:`Tracker._fast`) for ``N`` columns.
 
-    The joint state is ``x`` [13] and ``P`` [13,13], twice: the step predicts into the other
-    pair and keeps it only when it goes through. Every operation writes into an array allocated
-    here (``out=``), through views made once, and every product's operands are C-contiguous or
-    transposes of such (NumPy copies other strided operands first, ~1 us a call).
+    The joint state is one C-contiguous ``[P; x^T]`` [14,13] (``P`` [13,13] and ``x`` its rows),
+    twice: the step predicts into the other one and keeps it only when it goes through; its
+    prediction is then two products (``[F P; x^T] F^T``). Every operation writes into an array
+    allocated here (``out=``), through views made once, and every product's operands are
+    C-contiguous or transposes of such where the algebra allows (NumPy copies other strided
+    operands first, ~1 us a call). :attr:`kit` holds it all as one tuple for one unpacking.
     """
 
     def __init__(self, n: int) -> None:
         self.n = n
-        self.xs = (np.zeros(13), np.zeros(13))
-        self.ps = (np.zeros((13, 13)), np.zeros((13, 13)))
         self.cur = 0
-        #: per state: ``P[:7, :]`` (contiguous) and ``P[:, :7]``
-        self.rows = tuple(p[:7] for p in self.ps)
-        self.cols = tuple(p[:, :7] for p in self.ps)
-        self.fp = np.empty((13, 13))  # F P
-        self.d = np.empty(3 * n)  # p - a per coordinate, [3N]
-        self.d3 = self.d.reshape(3, n)
-        self.dx, self.dy, self.dz = self.d[:n], self.d[n : 2 * n], self.d[2 * n :]
-        self.db = np.empty(3 * n)  # pair: p - b
-        self.db3 = self.db.reshape(3, n)
-        self.dbx, self.dby, self.dbz = self.db[:n], self.db[n : 2 * n], self.db[2 * n :]
-        self.r = np.empty(n)
-        self.rb = np.empty(n)
-        self.c = np.empty(n)
-        self.nu = np.empty(n)
-        self.nu2 = np.empty(n)
-        self.u3 = np.empty((3, n))  # pair / rstd: unit vectors
+        self.ms = (np.zeros((14, 13)), np.zeros((14, 13)))
+        #: per state: ``[P; x^T]``, ``x`` [13], ``P`` [13,13], ``P[:7, :]``, ``P[:, :7]``
+        self.st = tuple((m, m[13], m[:13], m[:7], m[:13, :7]) for m in self.ms)
+        d = np.empty(3 * n)  # p - a per coordinate, [3N]
+        db = np.empty(3 * n)  # pair: p - b
         # [sqrt(w) H | sqrt(w) nu | 0 0 0]^T, [7,N]: its rows 0..2 times its transpose are the
         # rows [Y | b | 0] of the 7 x 7 information of the joint position block
-        self.gt = np.zeros((7, n))
-        self.h3 = self.gt[:3]
-        self.nus = self.gt[3]
-        self.s = np.empty(7)
-        self.bp = np.empty((7, 13))  # B P[:7, :], then + [I | 0]; its [:, :7] is I + B P77
-        self.bp7 = self.bp[:, :7]
-        self.t = np.empty((13, 7))
-        self.t3 = self.t[:, 3]
-        self.u = np.empty((13, 13))
+        gt = np.zeros((7, n))
+        bp = np.empty((7, 13))  # B P[:7, :], then + [I | 0]; its [:, :7] is I + B P77
+        t = np.empty((13, 7))
+        self.kit = (
+            np.empty((14, 13)),  # fm: F_aug [P; x^T]
+            d,
+            d.reshape(3, n),
+            d[:n],
+            d[n : 2 * n],
+            d[2 * n :],
+            db,
+            db.reshape(3, n),
+            db[:n],
+            db[n : 2 * n],
+            db[2 * n :],
+            np.empty(n),  # r
+            np.empty(n),  # rb
+            np.empty(n),  # c
+            np.empty(n),  # nu
+            np.empty((3, n)),  # u3: pair / rstd unit vectors
+            gt,
+            gt[:3],
+            gt[3],
+            gt.T,
+            np.empty(7),  # s
+            bp,
+            bp[:, :7],
+            t,
+            t[:, 3],
+            np.empty((13, 13)),  # u
+        )
 
 
 _EYE7_13 = np.eye(7, 13)
@@ -838,7 +849,7 @@ class Tracker:
         t_s: float,
         meas: FloatArray,
         sw: FloatArray,
-        gts: FloatArray,
+        gts: list[float],
         n_use: int,
         ref: int,
         ref_var: float,
@@ -859,8 +870,8 @@ class Tracker:
 
         ``sw`` [N]: ``sqrt(1 / var)`` of each used measurement, 0 for the others; the rows of
         ``H`` and ``nu`` are whitened by it, so that ``Y | b`` is one product. ``gts``: the gate
-        check's ``chi2 * sdv / var`` (0 where unused) against the whitened ``nu^2``. ``b7``
-        [7,7]: the bound's ``Y`` in ``[4:7, 4:7]`` (when ``has_bound``), zeros elsewhere;
+        check's ``chi2 * sdv / var`` (0 where unused) against the whitened ``nu^2``, as a list.
+        ``b7`` [7,7]: the bound's ``Y`` in ``[4:7, 4:7]`` (when ``has_bound``), zeros elsewhere;
         ``b73`` its rows ``:3``, into which the track's ``[Y | b | 0]`` is written.
         """
         dt = t_s - self.t_s
@@ -880,9 +891,8 @@ class Tracker:
             fb = self._fb = _FastBuffers(lin.n)
         src = fb.cur
         if self._j13 is None:  # enter the joint state (dummy entry 3 = 1)
-            x0, p0 = fb.xs[src], fb.ps[src]
-            x0.fill(0.0)
-            p0.fill(0.0)
+            m0, x0, p0 = fb.st[src][:3]
+            m0.fill(0.0)
             for s in (0, 1):
                 x0[_I13[s]] = self.xa[s]
                 p0[_IX13[s]] = self.Pa[s]
@@ -891,73 +901,65 @@ class Tracker:
         if got is None:
             f, qu = transition(dt, 1.0)
             f13 = np.zeros((13, 13))
-            q13 = np.zeros((13, 13))
+            q14 = np.zeros((14, 13))
             for s in (0, 1):
                 f13[_IX13[s]] = f
-                q13[_IX13[s]] = self._psd_all[s] * qu
+                q14[_IX13[s]] = self._psd_all[s] * qu
             f13[3, 3] = 1.0
-            got = (f13, np.ascontiguousarray(f13.T), q13)
+            fa = np.eye(14)  # [[F, 0], [0, 1]]: F_aug [P; x^T] F^T = [F P F^T; (F x)^T]
+            fa[:13, :13] = f13
+            got = (fa, np.ascontiguousarray(f13.T), q14)
             if len(self._fq13) < 1024:
                 self._fq13[dt] = got
-        f13, f13t, q13 = got
+        fa, f13t, q14 = got
+        (fm, d, d3, dx, dy, dz, db, db3, dbx, dby, dbz, r, rb, c, nu, u3, gt, h3, nus, gtt, sv,
+         bp, bp7, t, t3, u) = fb.kit  # fmt: skip
         dst = 1 - src
-        x = fb.xs[dst]
-        p = fb.ps[dst]
-        f13.dot(fb.xs[src], out=x)
-        f13.dot(fb.ps[src], out=fb.fp)
-        fb.fp.dot(f13t, out=p)
-        np.add(p, q13, out=p)
-        lin.sel_a.dot(x, out=fb.d)
-        r = fb.r
-        np.hypot(fb.dx, fb.dy, out=r)
-        np.hypot(r, fb.dz, out=r)
-        nu = fb.nu
+        m, x, p, rows, cols = fb.st[dst]
+        fa.dot(fb.ms[src], out=fm)
+        fm.dot(f13t, out=m)
+        np.add(m, q14, out=m)
+        lin.sel_a.dot(x, out=d)
+        np.hypot(dx, dy, out=r)
+        np.hypot(r, dz, out=r)
         kind = self.kind
         if kind == "toa":
             np.subtract(meas, r, out=nu)
-            np.divide(sw, r, out=fb.c)
-            np.multiply(fb.d3, fb.c, out=fb.h3)
+            np.divide(sw, r, out=c)
+            np.multiply(d3, c, out=h3)
         else:
-            u3 = fb.u3
-            np.divide(fb.d3, r, out=u3)
+            np.divide(d3, r, out=u3)
             if kind == "pair":
                 assert lin.sel_b is not None
-                lin.sel_b.dot(x, out=fb.db)
-                rb = fb.rb
-                np.hypot(fb.dbx, fb.dby, out=rb)
-                np.hypot(rb, fb.dbz, out=rb)
-                np.subtract(r, rb, out=fb.c)
-                np.divide(fb.db3, rb, out=fb.h3)
-                np.subtract(u3, fb.h3, out=u3)
+                lin.sel_b.dot(x, out=db)
+                np.hypot(dbx, dby, out=rb)
+                np.hypot(rb, dbz, out=rb)
+                np.subtract(r, rb, out=c)
+                np.divide(db3, rb, out=h3)
+                np.subtract(u3, h3, out=u3)
             else:
-                np.subtract(r, r.item(ref), out=fb.c)
+                np.subtract(r, r.item(ref), out=c)
                 np.subtract(u3, u3[:, ref : ref + 1].copy(), out=u3)
-            np.subtract(meas, fb.c, out=nu)
-            np.multiply(u3, sw, out=fb.h3)
-        nus = fb.nus
+            np.subtract(meas, c, out=nu)
+            np.multiply(u3, sw, out=h3)
         np.multiply(nu, sw, out=nus)
-        nu2 = fb.nu2
-        np.multiply(nus, nus, out=nu2)
-        np.subtract(nu2, gts, out=nu2)
-        if max(nu2.tolist()) > 0.0:  # the gate must look closer: the general path
-            return False
-        fb.h3.dot(fb.gt.T, out=b73)  # [Y | b | 0] of the track
+        for a_n, g_n in zip(nus.tolist(), gts, strict=True):
+            if a_n * a_n > g_n:  # the gate must look closer: the general path
+                return False
+        h3.dot(gtt, out=b73)  # [Y | b | 0] of the track
         if ref_var > 0:
-            sv = fb.s
-            fb.gt.dot(sw, out=sv)  # 1^T R_d^-1 [H | nu | 0]
+            gt.dot(sw, out=sv)  # 1^T R_d^-1 [H | nu | 0]
             b73 -= np.multiply.outer(sv[:3], sv / (1.0 / ref_var + wsum))
-        rows = fb.rows[dst]
-        b7.dot(rows, out=fb.bp)
-        np.add(fb.bp, _EYE7_13, out=fb.bp)
-        z = _solve(fb.bp7, b7)  # (I + B P77)^-1 B
-        t = fb.t
-        fb.cols[dst].dot(z, out=t)
-        np.add(x, fb.t3, out=x)
-        t.dot(rows, out=fb.u)
-        np.subtract(p, fb.u, out=p)
-        c = self.counts
-        c.instances += 1
-        c.measurements += n_use
+        b7.dot(rows, out=bp)
+        np.add(bp, _EYE7_13, out=bp)
+        z = _solve(bp7, b7)  # (I + B P77)^-1 B
+        cols.dot(z, out=t)
+        np.add(x, t3, out=x)
+        t.dot(rows, out=u)
+        np.subtract(p, u, out=p)
+        cn = self.counts
+        cn.instances += 1
+        cn.measurements += n_use
         lo, hi = self.bounds
         zz = x.item(2)
         if zz < lo or zz > hi:  # the projection of _project, on the track's part
@@ -1087,7 +1089,9 @@ class Tracker:
             b7_all[:, :, 4:7, 4:7] = blk_all[:, :, 1, :3, :3]
             b73_all = b7_all[:, :, :3]
             sw_all = np.sqrt(w_all)
-            gts_all = np.where(use_all, self.gate * sdv_all * w_all, 0.0)
+            gts_all: list[list[list[float]]] = np.where(
+                use_all, self.gate * sdv_all * w_all, 0.0
+            ).tolist()
         # windows that end on the fast path: their joint state, unpacked after the loop
         nf = b if fast else 0
         x13s = np.zeros((nf, 13))
