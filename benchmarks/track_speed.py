@@ -3,13 +3,15 @@
 ``python benchmarks/track_speed.py [--windows 100000] [--repeat 1] [--log PATH]``: simulates the
 benchmark log (``tdoa simulate --windows N -k 5 --gnbs 8 --seed 1``, as ``benchmarks/run.py``)
 unless ``--log`` names one, then runs the two commands alternately ``--repeat`` times and prints
-the CPU and wall time of each and the ratios track / ages (the target of issue 16: <= 1.5).
+the CPU and wall time of each, the ratios track / ages of the best runs, the medians, and the
+ratio of each pair of runs (the target of issue 16: <= 1.5).
 docs/benchmarks.md records the figures.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import tempfile
 from pathlib import Path
@@ -52,6 +54,14 @@ def main() -> None:
             f"track {best['track'][0]:.1f} s CPU / {best['track'][1]:.1f} s wall; "
             f"track/ages {best['track'][0] / best['ages'][0]:.2f}x CPU, "
             f"{best['track'][1] / best['ages'][1]:.2f}x wall"
+        )
+        pairs = [t[0] / g[0] for g, t in zip(times["ages"], times["track"], strict=True)]
+        med = {k: statistics.median(c for c, _ in v) for k, v in times.items()}
+        print(
+            f"median of {a.repeat}: ages {med['ages']:.1f} s CPU, track {med['track']:.1f} s CPU, "
+            f"track/ages {med['track'] / med['ages']:.2f}x CPU; each pair "
+            + ", ".join(f"{x:.2f}" for x in pairs)
+            + f" (median {statistics.median(pairs):.2f})"
         )
 
 
