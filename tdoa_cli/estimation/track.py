@@ -237,11 +237,11 @@ _ONES3 = np.ones(3)
 _XYZ = np.array([1.0, 1.0, 1.0, 0.0])
 _EYES: dict[int, FloatArray] = {}  # I_3 stacked S times (a same-shape add is cheaper)
 #: The one-mode tracker's joint state (:meth:`Tracker._fast`): the track's and the bound's state
-#: in one 13-vector ``[p_track, 0, p_bound, v_track, v_bound]``; index 3 is a dummy that stays
-#: 0 with zero variance, so the 7 x 7 position block carries ``b`` in its column 3.
+#: in one 13-vector ``[p_track, 1, p_bound, v_track, v_bound]``; index 3 is a dummy that stays
+#: 1 with zero variance (its row and column of ``P`` are 0), so the 7 x 7 position block carries
+#: ``b`` in its column 3 and the anchor differences are one affine product.
 _I13 = (np.array([0, 1, 2, 7, 8, 9]), np.array([4, 5, 6, 10, 11, 12]))
 _IX13 = (np.ix_(_I13[0], _I13[0]), np.ix_(_I13[1], _I13[1]))
-_EYE7 = np.eye(7)
 
 
 def _affine_selection(anchors_m: FloatArray) -> FloatArray:
@@ -857,13 +857,14 @@ class Tracker:
         b7: FloatArray,
         b73: FloatArray,
         has_bound: bool,
-    ) -> bool:
+    ) -> int:
         """One instance of the one-mode tracker in the common case, on the joint 13-state.
 
         The same algebra as :meth:`_step` (prediction, gate check, information update, height
         projection, divergence check) for an active track, a later instance within the gap,
-        usable measurements none of which the gate check flags, and a bound already started
-        (or none); returns False (nothing changed) otherwise, and :meth:`_step` takes it. The
+        usable measurements of which the gate keeps at least one, and a bound already started
+        (or none): returns the measurements used; -1 (nothing changed) otherwise, and
+        :meth:`_step` takes it. The
         track and the bound are one 13 x 13 block-diagonal covariance, so each product is one
         2-D call, and every call writes into the preallocated arrays of :class:`_FastBuffers`
         (NumPy's per-call overhead, ~0.5-1 us, is nearly all of the cost at this size).
@@ -882,7 +883,7 @@ class Tracker:
             and n_use
             and (self.b_on or not has_bound)
         ):
-            return False
+            return -1
         lin = self._lin
         assert lin is not None
         fb = self._fb
@@ -943,9 +944,14 @@ class Tracker:
             np.subtract(meas, c, out=nu)
             np.multiply(u3, sw, out=h3)
         np.multiply(nu, sw, out=nus)
-        for a_n, g_n in zip(nus.tolist(), gts, strict=True):
-            if a_n * a_n > g_n:  # the gate must look closer: the general path
-                return False
+        nl = nus.tolist()
+        used = n_use
+        for a_n, g_n in zip(nl, gts, strict=True):
+            if a_n * a_n > g_n:  # the gate must look closer (as _gate, on the whitened rows)
+                used, sw, wsum = self._fast_gate(nl, gts, p, h3, gt, sw, n_use, wsum)
+                if not used:  # every measurement gated out: the general path
+                    return -1
+                break
         h3.dot(gtt, out=b73)  # [Y | b | 0] of the track
         if ref_var > 0:
             gt.dot(sw, out=sv)  # 1^T R_d^-1 [H | nu | 0]
@@ -960,6 +966,7 @@ class Tracker:
         cn = self.counts
         cn.instances += 1
         cn.measurements += n_use
+        cn.gated += n_use - used
         lo, hi = self.bounds
         zz = x.item(2)
         if zz < lo or zz > hi:  # the projection of _project, on the track's part
@@ -977,7 +984,43 @@ class Tracker:
             self._sync()
             self.counts.reinit_divergence += 1
             self._deactivate()
-        return True
+        return used
+
+    def _fast_gate(
+        self,
+        nl: list[float],
+        gts: list[float],
+        p: FloatArray,
+        h3: FloatArray,
+        gt: FloatArray,
+        sw: FloatArray,
+        n_use: int,
+        wsum: float,
+    ) -> tuple[int, FloatArray, float]:
+        """Apply the gate of :meth:`_gate` in the fast path, when its cheap check flags a value.
+
+        ``nl``: the whitened innovations ``nu / sigma`` [N]; ``p`` the predicted joint covariance
+        (the track's position block ``[:3, :3]``), ``h3`` the whitened ``H^T`` [3,N] (a view of
+        ``gt``). A measurement is kept when ``(nu / sigma)^2 <= chi2 (h P h^T / sigma^2) + gts``
+        (``nu^2 <= chi2 S_nn``, both sides over ``sigma^2``). The columns of ``gt`` of the others
+        are zeroed. Returns the count kept, the weights ``sqrt(1 / var)`` of the kept ones and
+        their sum of ``1 / var``.
+        """
+        hph: list[float] = (h3 * p[:3, :3].dot(h3)).sum(axis=0).tolist()
+        gate = self.gate
+        drop = [
+            n
+            for n, (a_n, g_n, s_n) in enumerate(zip(nl, gts, hph, strict=True))
+            if g_n > 0 and not a_n * a_n <= gate * s_n + g_n
+        ]
+        if not drop:
+            return n_use, sw, wsum
+        if len(drop) >= n_use:
+            return 0, sw, wsum
+        gt[:, drop] = 0.0
+        sw = sw.copy()
+        sw[drop] = 0.0
+        return n_use - len(drop), sw, float((sw * sw).sum())
 
     def coast_to(self, t_ns: int, t_s: float) -> None:
         """Predict the state to a window's time when its latest instance was already seen or empty."""
@@ -1123,7 +1166,7 @@ class Tracker:
                 b7w, b73w, sww, gtw = b7_all[wi], b73_all[wi], sw_all[wi], gts_all[wi]
             for i in range(k):
                 if fast:
-                    if self._fast(
+                    used = self._fast(
                         tw[i],
                         tsw[i],
                         mw[i],
@@ -1136,8 +1179,9 @@ class Tracker:
                         b7w[i],
                         b73w[i],
                         tok[i],
-                    ):
-                        got = nu_w[i] if self.active else -1
+                    )
+                    if used >= 0:
+                        got = used if self.active else -1
                         continue
                     self._sync()
                 got = step(
