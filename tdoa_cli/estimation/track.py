@@ -38,6 +38,7 @@ only), which takes nearly every instance of a CV track (docs/tracking.md, "The t
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal, cast
@@ -244,17 +245,21 @@ _I13 = (np.array([0, 1, 2, 7, 8, 9]), np.array([4, 5, 6, 10, 11, 12]))
 _IX13 = (np.ix_(_I13[0], _I13[0]), np.ix_(_I13[1], _I13[1]))
 
 
-def _affine_selection(anchors_m: FloatArray) -> FloatArray:
+def _affine_selection(anchors_m: FloatArray, rolled: bool = False) -> FloatArray:
     """``S`` [3N,13] with ``S x = [p_x - a_x, p_y - a_y, p_z - a_z]`` (each [N]) of the joint state.
 
     ``x`` is the fast path's 13-state (:data:`_I13`) with 1 in its dummy entry 3; ``p`` its
-    track position, ``a`` [N,3] the anchor of each column.
+    track position, ``a`` [N,3] the anchor of each column. ``rolled``: [9N,13], the same
+    followed by the coordinates rolled once and twice (``[y, z, x]``, ``[z, x, y]``), so that
+    two ``hypot`` of same-shape [3N] arrays give every range three times.
     """
     n = anchors_m.shape[0]
     sel = np.zeros((3 * n, 13))
     for c in range(3):
         sel[c * n : (c + 1) * n, c] = 1.0
         sel[c * n : (c + 1) * n, 3] = -anchors_m[:, c]
+    if rolled:
+        sel = np.concatenate([sel, np.roll(sel, -n, axis=0), np.roll(sel, -2 * n, axis=0)])
     return sel
 
 
@@ -270,37 +275,45 @@ class _FastBuffers:
     """
 
     def __init__(self, n: int) -> None:
+        # LAPACK's dgesv through SciPy's wrapper: ~1 us a call less than NumPy's solve gufunc
+        # for one 7 x 7 system; imported here, so that only the tracker pays the import
+        from scipy.linalg.lapack import dgesv
+
         self.n = n
         self.cur = 0
         self.ms = (np.zeros((14, 13)), np.zeros((14, 13)))
         #: per state: ``[P; x^T]``, ``x`` [13], ``P`` [13,13], ``P[:7, :]``, ``P[:, :7]``
         self.st = tuple((m, m[13], m[:13], m[:7], m[:13, :7]) for m in self.ms)
-        d = np.empty(3 * n)  # p - a per coordinate, [3N]
+        d = np.empty(9 * n)  # p - a per coordinate, [3N], then rolled twice
         db = np.empty(3 * n)  # pair: p - b
         # [sqrt(w) H | sqrt(w) nu | 0 0 0]^T, [7,N]: its rows 0..2 times its transpose are the
         # rows [Y | b | 0] of the 7 x 7 information of the joint position block
         gt = np.zeros((7, n))
         bp = np.empty((7, 13))  # B P[:7, :], then + [I | 0]; its [:, :7] is I + B P77
         t = np.empty((13, 7))
+        r3 = np.empty(3 * n)
         self.kit = (
             np.empty((14, 13)),  # fm: F_aug [P; x^T]
             d,
-            d.reshape(3, n),
-            d[:n],
-            d[n : 2 * n],
-            d[2 * n :],
+            d[: 3 * n].reshape(3, n),
+            d[: 3 * n],
+            d[3 * n : 6 * n],
+            d[6 * n :],
             db,
             db.reshape(3, n),
             db[:n],
             db[n : 2 * n],
             db[2 * n :],
-            np.empty(n),  # r
+            r3,  # the ranges, three times
+            r3[:n],
             np.empty(n),  # rb
             np.empty(n),  # c
+            np.empty(3 * n),  # c3
             np.empty(n),  # nu
             np.empty((3, n)),  # u3: pair / rstd unit vectors
             gt,
             gt[:3],
+            gt[:3].reshape(3 * n),
             gt[3],
             gt.T,
             np.empty(7),  # s
@@ -309,10 +322,12 @@ class _FastBuffers:
             t,
             t[:, 3],
             np.empty((13, 13)),  # u
+            dgesv,
         )
 
 
 _EYE7_13 = np.eye(7, 13)
+_MUL, _SUB = operator.mul, operator.sub
 
 
 def _solve_np(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -363,7 +378,7 @@ class _Linear:
             self.b4 = np.concatenate([self.col_b, np.zeros((n, 1))], axis=1).ravel()
         # the fast path's (Tracker._fast) differences to the anchors as one product with the
         # joint 13-state, whose dummy entry 3 holds 1: row c * N + n gives p_c - a_nc
-        self.sel_a = _affine_selection(self.col_a)
+        self.sel_a = _affine_selection(self.col_a, rolled=True)
         self.sel_b = None if self.col_b is None else _affine_selection(self.col_b)
 
     def one(self, x: FloatArray, meas: FloatArray, ref: int) -> FloatArray:
@@ -848,7 +863,7 @@ class Tracker:
         t_ns: int,
         t_s: float,
         meas: FloatArray,
-        sw: FloatArray,
+        sw3: FloatArray,
         gts: list[float],
         n_use: int,
         ref: int,
@@ -869,8 +884,9 @@ class Tracker:
         2-D call, and every call writes into the preallocated arrays of :class:`_FastBuffers`
         (NumPy's per-call overhead, ~0.5-1 us, is nearly all of the cost at this size).
 
-        ``sw`` [N]: ``sqrt(1 / var)`` of each used measurement, 0 for the others; the rows of
-        ``H`` and ``nu`` are whitened by it, so that ``Y | b`` is one product. ``gts``: the gate
+        ``sw3`` [3N]: ``sqrt(1 / var)`` of each used measurement, 0 for the others, three times
+        (``sw``: the first N); the rows of ``H`` and ``nu`` are whitened by it, so that ``Y | b``
+        is one product. ``gts``: the gate
         check's ``chi2 * sdv / var`` (0 where unused) against the whitened ``nu^2``, as a list.
         ``b7`` [7,7]: the bound's ``Y`` in ``[4:7, 4:7]`` (when ``has_bound``), zeros elsewhere;
         ``b73`` its rows ``:3``, into which the track's ``[Y | b | 0]`` is written.
@@ -913,21 +929,22 @@ class Tracker:
             if len(self._fq13) < 1024:
                 self._fq13[dt] = got
         fa, f13t, q14 = got
-        (fm, d, d3, dx, dy, dz, db, db3, dbx, dby, dbz, r, rb, c, nu, u3, gt, h3, nus, gtt, sv,
-         bp, bp7, t, t3, u) = fb.kit  # fmt: skip
+        (fm, d, d3, d0, d1, d2, db, db3, dbx, dby, dbz, r3, r, rb, c, c3, nu, u3, gt, h3, h3f,
+         nus, gtt, sv, bp, bp7, t, t3, u, dgesv) = fb.kit  # fmt: skip
+        sw = sw3[: fb.n]
         dst = 1 - src
         m, x, p, rows, cols = fb.st[dst]
         fa.dot(fb.ms[src], out=fm)
         fm.dot(f13t, out=m)
         np.add(m, q14, out=m)
         lin.sel_a.dot(x, out=d)
-        np.hypot(dx, dy, out=r)
-        np.hypot(r, dz, out=r)
+        np.hypot(d0, d1, out=r3)
+        np.hypot(r3, d2, out=r3)
         kind = self.kind
         if kind == "toa":
             np.subtract(meas, r, out=nu)
-            np.divide(sw, r, out=c)
-            np.multiply(d3, c, out=h3)
+            np.divide(sw3, r3, out=c3)
+            np.multiply(d0, c3, out=h3f)
         else:
             np.divide(d3, r, out=u3)
             if kind == "pair":
@@ -946,19 +963,18 @@ class Tracker:
         np.multiply(nu, sw, out=nus)
         nl = nus.tolist()
         used = n_use
-        for a_n, g_n in zip(nl, gts, strict=True):
-            if a_n * a_n > g_n:  # the gate must look closer (as _gate, on the whitened rows)
-                used, sw, wsum = self._fast_gate(nl, gts, p, h3, gt, sw, n_use, wsum)
-                if not used:  # every measurement gated out: the general path
-                    return -1
-                break
+        if max(map(_SUB, map(_MUL, nl, nl), gts)) > 0.0:  # the gate must look closer (as
+            # _gate, on the whitened rows)
+            used, sw, wsum = self._fast_gate(nl, gts, p, h3, gt, sw, n_use, wsum)
+            if not used:  # every measurement gated out: the general path
+                return -1
         h3.dot(gtt, out=b73)  # [Y | b | 0] of the track
         if ref_var > 0:
             gt.dot(sw, out=sv)  # 1^T R_d^-1 [H | nu | 0]
             b73 -= np.multiply.outer(sv[:3], sv / (1.0 / ref_var + wsum))
         b7.dot(rows, out=bp)
         np.add(bp, _EYE7_13, out=bp)
-        z = _solve(bp7, b7)  # (I + B P77)^-1 B
+        z = dgesv(bp7, b7)[2]  # (I + B P77)^-1 B
         cols.dot(z, out=t)
         np.add(x, t3, out=x)
         t.dot(rows, out=u)
@@ -1131,7 +1147,7 @@ class Tracker:
             b7_all = np.zeros((b, k, 7, 7))
             b7_all[:, :, 4:7, 4:7] = blk_all[:, :, 1, :3, :3]
             b73_all = b7_all[:, :, :3]
-            sw_all = np.sqrt(w_all)
+            sw_all = np.tile(np.sqrt(w_all), 3)  # [B,K,3N]
             gts_all: list[list[list[float]]] = np.where(
                 use_all, self.gate * sdv_all * w_all, 0.0
             ).tolist()
