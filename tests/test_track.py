@@ -315,3 +315,50 @@ def test_denoise_does_not_import_scipy_stats() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+@pytest.mark.parametrize("kind", ["toa", "rstd"])
+def test_the_fast_path_gates_an_outlier_itself(kind: str) -> None:
+    """A 30 m outlier in one column of some instances is gated inside the fast path.
+
+    Only the start takes the general step; the fixes, covariances, bounds and counts equal the
+    general step's (1e-9), and every outlier is counted as gated.
+    """
+    sim, batch = _flight(n_windows=80, seed=5, kind=kind)
+    dep = sim.deployment
+    prep = prepare(batch, dep, CFG)
+    meas = prep.meas_m.copy()
+    hit = np.arange(10, 80, 7)  # windows; their latest instance gets the outlier
+    col = (batch.ref[hit] + 1) % meas.shape[2]  # never the RSTD reference
+    meas[hit, -1, col] += 30.0
+    out = []
+    for fast in (True, False):
+        tr = track.Tracker(dep.positions_m, batch.kind, None, tracker_solver_kwargs(dep, CFG))
+        tr.use_fast = fast
+        general = 0
+        step = tr._step  # noqa: SLF001 - counted, not changed
+
+        def counted(*a: object, _step: object = step) -> int:
+            nonlocal general
+            general += 1
+            return _step(*a)  # type: ignore[operator,no-any-return]
+
+        tr._step = counted  # type: ignore[method-assign]  # noqa: SLF001
+        fx, pcrb = tr.run(
+            meas, prep.var_m2, prep.valid, batch.t_ns, batch.ref, None, batch.truth_pos_m
+        )
+        out.append((tr.counts, fx, pcrb, general))
+    (c_fast, f_fast, p_fast, g_fast), (c_slow, f_slow, p_slow, g_slow) = out
+    assert c_fast == c_slow
+    assert c_fast.gated >= hit.size
+    assert g_fast == c_fast.inits == 1
+    assert g_slow == c_slow.instances
+    np.testing.assert_array_equal(f_fast.n_used, f_slow.n_used)
+    assert (f_fast.n_used[hit] < f_fast.n_used.max()).all()
+    for xa, xb in (
+        (f_fast.position_m, f_slow.position_m),
+        (f_fast.covariance_m2, f_slow.covariance_m2),
+        (f_fast.velocity_mps, f_slow.velocity_mps),
+        (p_fast, p_slow),
+    ):
+        np.testing.assert_allclose(xa, xb, rtol=1e-9, atol=1e-12)
