@@ -38,6 +38,7 @@ only), which takes nearly every instance of a CV track (docs/tracking.md, "The t
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal, cast
@@ -237,11 +238,96 @@ _ONES3 = np.ones(3)
 _XYZ = np.array([1.0, 1.0, 1.0, 0.0])
 _EYES: dict[int, FloatArray] = {}  # I_3 stacked S times (a same-shape add is cheaper)
 #: The one-mode tracker's joint state (:meth:`Tracker._fast`): the track's and the bound's state
-#: in one 13-vector ``[p_track, 0, p_bound, v_track, v_bound]``; index 3 is a dummy that stays
-#: 0 with zero variance, so the 7 x 7 position block carries ``b`` in its column 3.
+#: in one 13-vector ``[p_track, 1, p_bound, v_track, v_bound]``; index 3 is a dummy that stays
+#: 1 with zero variance (its row and column of ``P`` are 0), so the 7 x 7 position block carries
+#: ``b`` in its column 3 and the anchor differences are one affine product.
 _I13 = (np.array([0, 1, 2, 7, 8, 9]), np.array([4, 5, 6, 10, 11, 12]))
 _IX13 = (np.ix_(_I13[0], _I13[0]), np.ix_(_I13[1], _I13[1]))
-_EYE7 = np.eye(7)
+
+
+def _affine_selection(anchors_m: FloatArray, rolled: bool = False) -> FloatArray:
+    """``S`` [3N,13] with ``S x = [p_x - a_x, p_y - a_y, p_z - a_z]`` (each [N]) of the joint state.
+
+    ``x`` is the fast path's 13-state (:data:`_I13`) with 1 in its dummy entry 3; ``p`` its
+    track position, ``a`` [N,3] the anchor of each column. ``rolled``: [9N,13], the same
+    followed by the coordinates rolled once and twice (``[y, z, x]``, ``[z, x, y]``), so that
+    two ``hypot`` of same-shape [3N] arrays give every range three times.
+    """
+    n = anchors_m.shape[0]
+    sel = np.zeros((3 * n, 13))
+    for c in range(3):
+        sel[c * n : (c + 1) * n, c] = 1.0
+        sel[c * n : (c + 1) * n, 3] = -anchors_m[:, c]
+    if rolled:
+        sel = np.concatenate([sel, np.roll(sel, -n, axis=0), np.roll(sel, -2 * n, axis=0)])
+    return sel
+
+
+class _FastBuffers:
+    """The preallocated arrays of the fast path (:meth:`Tracker._fast`) for ``N`` columns.
+
+    The joint state is one C-contiguous ``[P; x^T]`` [14,13] (``P`` [13,13] and ``x`` its rows),
+    twice: the step predicts into the other one and keeps it only when it goes through; its
+    prediction is then two products (``[F P; x^T] F^T``). Every operation writes into an array
+    allocated here (``out=``), through views made once, and every product's operands are
+    C-contiguous or transposes of such where the algebra allows (NumPy copies other strided
+    operands first, ~1 us a call). :attr:`kit` holds it all as one tuple for one unpacking.
+    """
+
+    def __init__(self, n: int) -> None:
+        # LAPACK's dgesv through SciPy's wrapper: ~1 us a call less than NumPy's solve gufunc
+        # for one 7 x 7 system; imported here, so that only the tracker pays the import
+        from scipy.linalg.lapack import dgesv
+
+        self.n = n
+        self.cur = 0
+        self.ms = (np.zeros((14, 13)), np.zeros((14, 13)))
+        #: per state: ``[P; x^T]``, ``x`` [13], ``P`` [13,13], ``P[:7, :]``, ``P[:, :7]``
+        self.st = tuple((m, m[13], m[:13], m[:7], m[:13, :7]) for m in self.ms)
+        d = np.empty(9 * n)  # p - a per coordinate, [3N], then rolled twice
+        db = np.empty(3 * n)  # pair: p - b
+        # [sqrt(w) H | sqrt(w) nu | 0 0 0]^T, [7,N]: its rows 0..2 times its transpose are the
+        # rows [Y | b | 0] of the 7 x 7 information of the joint position block
+        gt = np.zeros((7, n))
+        bp = np.empty((7, 13))  # B P[:7, :], then + [I | 0]; its [:, :7] is I + B P77
+        t = np.empty((13, 7))
+        r3 = np.empty(3 * n)
+        self.kit = (
+            np.empty((14, 13)),  # fm: F_aug [P; x^T]
+            d,
+            d[: 3 * n].reshape(3, n),
+            d[: 3 * n],
+            d[3 * n : 6 * n],
+            d[6 * n :],
+            db,
+            db.reshape(3, n),
+            db[:n],
+            db[n : 2 * n],
+            db[2 * n :],
+            r3,  # the ranges, three times
+            r3[:n],
+            np.empty(n),  # rb
+            np.empty(n),  # c
+            np.empty(3 * n),  # c3
+            np.empty(n),  # nu
+            np.empty((3, n)),  # u3: pair / rstd unit vectors
+            gt,
+            gt[:3],
+            gt[:3].reshape(3 * n),
+            gt[3],
+            gt.T,
+            np.empty(7),  # s
+            bp,
+            bp[:, :7],
+            t,
+            t[:, 3],
+            np.empty((13, 13)),  # u
+            dgesv,
+        )
+
+
+_EYE7_13 = np.eye(7, 13)
+_MUL, _SUB = operator.mul, operator.sub
 
 
 def _solve_np(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -290,6 +376,10 @@ class _Linear:
         self.b4: FloatArray | None = None
         if self.col_b is not None:
             self.b4 = np.concatenate([self.col_b, np.zeros((n, 1))], axis=1).ravel()
+        # the fast path's (Tracker._fast) differences to the anchors as one product with the
+        # joint 13-state, whose dummy entry 3 holds 1: row c * N + n gives p_c - a_nc
+        self.sel_a = _affine_selection(self.col_a, rolled=True)
+        self.sel_b = None if self.col_b is None else _affine_selection(self.col_b)
 
     def one(self, x: FloatArray, meas: FloatArray, ref: int) -> FloatArray:
         """``[H | nu]`` ``[N,4]`` of every column at the position of the state ``x`` [6].
@@ -445,6 +535,7 @@ class Tracker:
         #: the joint 13-state ``(x, P)`` of the one-mode fast path while it is current (then
         #: ``xa``, ``Pa`` are stale; :meth:`_sync` writes them back)
         self._j13: tuple[FloatArray, FloatArray] | None = None
+        self._fb: _FastBuffers | None = None
 
     # ------------------------------------------------------------------------------------
     def _init(
@@ -772,26 +863,33 @@ class Tracker:
         t_ns: int,
         t_s: float,
         meas: FloatArray,
-        w4: FloatArray,
-        gthr: FloatArray,
+        sw3: FloatArray,
+        gts: list[float],
         n_use: int,
         ref: int,
         ref_var: float,
         wsum: float,
-        w: FloatArray,
-        blk7: FloatArray,
+        b7: FloatArray,
+        b73: FloatArray,
         has_bound: bool,
-    ) -> bool:
+    ) -> int:
         """One instance of the one-mode tracker in the common case, on the joint 13-state.
 
         The same algebra as :meth:`_step` (prediction, gate check, information update, height
         projection, divergence check) for an active track, a later instance within the gap,
-        usable measurements none of which the gate check flags, and a bound already started
-        (or none); returns False (nothing changed) otherwise, and :meth:`_step` takes it. The
+        usable measurements of which the gate keeps at least one, and a bound already started
+        (or none): returns the measurements used; -1 (nothing changed) otherwise, and
+        :meth:`_step` takes it. The
         track and the bound are one 13 x 13 block-diagonal covariance, so each product is one
-        2-D call (NumPy's stacked products cost ~2.5 us each, a 2-D ``dot`` ~1 us). ``blk7``
-        [7,7]: the bound's ``Y`` in ``[4:7, 4:7]`` (when ``has_bound``), zeros elsewhere; the
-        track's ``[Y | b]`` is written into ``[0:3, 0:4]``.
+        2-D call, and every call writes into the preallocated arrays of :class:`_FastBuffers`
+        (NumPy's per-call overhead, ~0.5-1 us, is nearly all of the cost at this size).
+
+        ``sw3`` [3N]: ``sqrt(1 / var)`` of each used measurement, 0 for the others, three times
+        (``sw``: the first N); the rows of ``H`` and ``nu`` are whitened by it, so that ``Y | b``
+        is one product. ``gts``: the gate
+        check's ``chi2 * sdv / var`` (0 where unused) against the whitened ``nu^2``, as a list.
+        ``b7`` [7,7]: the bound's ``Y`` in ``[4:7, 4:7]`` (when ``has_bound``), zeros elsewhere;
+        ``b73`` its rows ``:3``, into which the track's ``[Y | b | 0]`` is written.
         """
         dt = t_s - self.t_s
         if not (
@@ -801,49 +899,90 @@ class Tracker:
             and n_use
             and (self.b_on or not has_bound)
         ):
-            return False
-        j = self._j13
-        if j is None:
-            x = np.zeros(13)
-            p = np.zeros((13, 13))
+            return -1
+        lin = self._lin
+        assert lin is not None
+        fb = self._fb
+        if fb is None or fb.n != lin.n:
+            self._sync()
+            fb = self._fb = _FastBuffers(lin.n)
+        src = fb.cur
+        if self._j13 is None:  # enter the joint state (dummy entry 3 = 1)
+            m0, x0, p0 = fb.st[src][:3]
+            m0.fill(0.0)
             for s in (0, 1):
-                x[_I13[s]] = self.xa[s]
-                p[_IX13[s]] = self.Pa[s]
-        else:
-            x, p = j
+                x0[_I13[s]] = self.xa[s]
+                p0[_IX13[s]] = self.Pa[s]
+            x0[3] = 1.0
         got = self._fq13.get(dt)
         if got is None:
             f, qu = transition(dt, 1.0)
             f13 = np.zeros((13, 13))
-            q13 = np.zeros((13, 13))
+            q14 = np.zeros((14, 13))
             for s in (0, 1):
                 f13[_IX13[s]] = f
-                q13[_IX13[s]] = self._psd_all[s] * qu
-            got = (f13, np.ascontiguousarray(f13.T), q13)
+                q14[_IX13[s]] = self._psd_all[s] * qu
+            f13[3, 3] = 1.0
+            fa = np.eye(14)  # [[F, 0], [0, 1]]: F_aug [P; x^T] F^T = [F P F^T; (F x)^T]
+            fa[:13, :13] = f13
+            got = (fa, np.ascontiguousarray(f13.T), q14)
             if len(self._fq13) < 1024:
                 self._fq13[dt] = got
-        f13, f13t, q13 = got
-        x = f13.dot(x)
-        p = f13.dot(p).dot(f13t) + q13
-        assert self._lin is not None
-        g = self._lin.one(x, meas, ref)  # x[3] (the dummy) fills the unused 4th entry
-        nu = g[:, 3]
-        if np.count_nonzero(nu * nu > gthr):  # the gate must look closer: the general path
-            return False
-        info = (g * w4).T.dot(g)
+        fa, f13t, q14 = got
+        (fm, d, d3, d0, d1, d2, db, db3, dbx, dby, dbz, r3, r, rb, c, c3, nu, u3, gt, h3, h3f,
+         nus, gtt, sv, bp, bp7, t, t3, u, dgesv) = fb.kit  # fmt: skip
+        sw = sw3[: fb.n]
+        dst = 1 - src
+        m, x, p, rows, cols = fb.st[dst]
+        fa.dot(fb.ms[src], out=fm)
+        fm.dot(f13t, out=m)
+        np.add(m, q14, out=m)
+        lin.sel_a.dot(x, out=d)
+        np.hypot(d0, d1, out=r3)
+        np.hypot(r3, d2, out=r3)
+        kind = self.kind
+        if kind == "toa":
+            np.subtract(meas, r, out=nu)
+            np.divide(sw3, r3, out=c3)
+            np.multiply(d0, c3, out=h3f)
+        else:
+            np.divide(d3, r, out=u3)
+            if kind == "pair":
+                assert lin.sel_b is not None
+                lin.sel_b.dot(x, out=db)
+                np.hypot(dbx, dby, out=rb)
+                np.hypot(rb, dbz, out=rb)
+                np.subtract(r, rb, out=c)
+                np.divide(db3, rb, out=h3)
+                np.subtract(u3, h3, out=u3)
+            else:
+                np.subtract(r, r.item(ref), out=c)
+                np.subtract(u3, u3[:, ref : ref + 1].copy(), out=u3)
+            np.subtract(meas, c, out=nu)
+            np.multiply(u3, sw, out=h3)
+        np.multiply(nu, sw, out=nus)
+        nl = nus.tolist()
+        used = n_use
+        if max(map(_SUB, map(_MUL, nl, nl), gts)) > 0.0:  # the gate must look closer (as
+            # _gate, on the whitened rows)
+            used, sw, wsum = self._fast_gate(nl, gts, p, h3, gt, sw, n_use, wsum)
+            if not used:  # every measurement gated out: the general path
+                return -1
+        h3.dot(gtt, out=b73)  # [Y | b | 0] of the track
         if ref_var > 0:
-            s = w.dot(g)
-            info -= s[:, None] * (s[None, :] / (1.0 / ref_var + wsum))
-        blk7[:3, :4] = info[:3]
-        a = blk7.dot(p[:7, :7])
-        a += _EYE7
-        z = _solve(a, blk7)
-        t = p[:, :7].dot(z)
-        x += t[:, 3]
-        p -= t.dot(p[:7, :])
-        c = self.counts
-        c.instances += 1
-        c.measurements += n_use
+            gt.dot(sw, out=sv)  # 1^T R_d^-1 [H | nu | 0]
+            b73 -= np.multiply.outer(sv[:3], sv / (1.0 / ref_var + wsum))
+        b7.dot(rows, out=bp)
+        np.add(bp, _EYE7_13, out=bp)
+        z = dgesv(bp7, b7)[2]  # (I + B P77)^-1 B
+        cols.dot(z, out=t)
+        np.add(x, t3, out=x)
+        t.dot(rows, out=u)
+        np.subtract(p, u, out=p)
+        cn = self.counts
+        cn.instances += 1
+        cn.measurements += n_use
+        cn.gated += n_use - used
         lo, hi = self.bounds
         zz = x.item(2)
         if zz < lo or zz > hi:  # the projection of _project, on the track's part
@@ -855,12 +994,49 @@ class Tracker:
         self.t_s = t_s
         if has_bound:
             self.b_t = t_s
+        fb.cur = dst
         self._j13 = (x, p)
         if not p.item(0) + p.item(14) + p.item(28) <= self._max_var:
             self._sync()
             self.counts.reinit_divergence += 1
             self._deactivate()
-        return True
+        return used
+
+    def _fast_gate(
+        self,
+        nl: list[float],
+        gts: list[float],
+        p: FloatArray,
+        h3: FloatArray,
+        gt: FloatArray,
+        sw: FloatArray,
+        n_use: int,
+        wsum: float,
+    ) -> tuple[int, FloatArray, float]:
+        """Apply the gate of :meth:`_gate` in the fast path, when its cheap check flags a value.
+
+        ``nl``: the whitened innovations ``nu / sigma`` [N]; ``p`` the predicted joint covariance
+        (the track's position block ``[:3, :3]``), ``h3`` the whitened ``H^T`` [3,N] (a view of
+        ``gt``). A measurement is kept when ``(nu / sigma)^2 <= chi2 (h P h^T / sigma^2) + gts``
+        (``nu^2 <= chi2 S_nn``, both sides over ``sigma^2``). The columns of ``gt`` of the others
+        are zeroed. Returns the count kept, the weights ``sqrt(1 / var)`` of the kept ones and
+        their sum of ``1 / var``.
+        """
+        hph: list[float] = (h3 * p[:3, :3].dot(h3)).sum(axis=0).tolist()
+        gate = self.gate
+        drop = [
+            n
+            for n, (a_n, g_n, s_n) in enumerate(zip(nl, gts, hph, strict=True))
+            if g_n > 0 and not a_n * a_n <= gate * s_n + g_n
+        ]
+        if not drop:
+            return n_use, sw, wsum
+        if len(drop) >= n_use:
+            return 0, sw, wsum
+        gt[:, drop] = 0.0
+        sw = sw.copy()
+        sw[drop] = 0.0
+        return n_use - len(drop), sw, float((sw * sw).sum())
 
     def coast_to(self, t_ns: int, t_s: float) -> None:
         """Predict the state to a window's time when its latest instance was already seen or empty."""
@@ -970,6 +1146,11 @@ class Tracker:
         if fast:
             b7_all = np.zeros((b, k, 7, 7))
             b7_all[:, :, 4:7, 4:7] = blk_all[:, :, 1, :3, :3]
+            b73_all = b7_all[:, :, :3]
+            sw_all = np.tile(np.sqrt(w_all), 3)  # [B,K,3N]
+            gts_all: list[list[list[float]]] = np.where(
+                use_all, self.gate * sdv_all * w_all, 0.0
+            ).tolist()
         # windows that end on the fast path: their joint state, unpacked after the loop
         nf = b if fast else 0
         x13s = np.zeros((nf, 13))
@@ -997,25 +1178,26 @@ class Tracker:
                 blk_all[wi],
             )
             w4w = w4_all[wi] if w4_all is not None else None
-            b7w = b7_all[wi] if fast else None
+            if fast:
+                b7w, b73w, sww, gtw = b7_all[wi], b73_all[wi], sw_all[wi], gts_all[wi]
             for i in range(k):
                 if fast:
-                    assert w4w is not None and b7w is not None
-                    if self._fast(
+                    used = self._fast(
                         tw[i],
                         tsw[i],
                         mw[i],
-                        w4w[i],
-                        gw[i],
+                        sww[i],
+                        gtw[i],
                         nu_w[i],
                         r,
                         rv_w[i],
                         ws_w[i],
-                        ww[i],
                         b7w[i],
+                        b73w[i],
                         tok[i],
-                    ):
-                        got = nu_w[i] if self.active else -1
+                    )
+                    if used >= 0:
+                        got = used if self.active else -1
                         continue
                     self._sync()
                 got = step(
