@@ -200,3 +200,20 @@ def test_without_dask_the_cluster_options_name_the_extra(inputs, tmp_path, monke
 def test_stdin_stays_local(inputs):
     res = CliRunner().invoke(main, ["denoise", "-", "-o", "-", "--workers", "1"], input=b"")
     assert res.exit_code == 2 and "stay local" in res.output
+
+
+@pytest.mark.slow
+def test_local_cluster_workers_do_not_trim_memory_at_every_free(monkeypatch):
+    """Dask's MALLOC_TRIM_THRESHOLD_=65536 made every deployment 1.5x dearer: tdoa's local
+    cluster spawns its workers without it (the thread settings of Dask stay)."""
+    pytest.importorskip("distributed")
+    import os
+
+    from tdoa_cli.analysis.cluster import dask_client
+
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
+    with dask_client(None, 1) as client:
+        (env,) = client.run(
+            lambda: {k: os.environ.get(k) for k in ("MALLOC_TRIM_THRESHOLD_", "OMP_NUM_THREADS")}
+        ).values()
+    assert env == {"MALLOC_TRIM_THRESHOLD_": None, "OMP_NUM_THREADS": "1"}

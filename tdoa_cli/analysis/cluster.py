@@ -116,6 +116,28 @@ def _temporaries_plugin() -> Any:
     return RemoveTemporaries()
 
 
+#: environment variables Dask's nanny sets in a worker it spawns that tdoa's local cluster drops
+DROPPED_WORKER_ENVIRON = ("MALLOC_TRIM_THRESHOLD_",)
+
+
+def worker_environ() -> dict[str, Any]:
+    """Return Dask's pre-spawn environment of a worker without :data:`DROPPED_WORKER_ENVIRON`.
+
+    Dask sets ``MALLOC_TRIM_THRESHOLD_=65536`` so that a worker hands freed memory back to the
+    system at once. The study's NumPy code allocates and frees arrays of a few hundred kB by
+    the thousand; with that setting each one is a fresh ``mmap`` and its page faults, and a
+    deployment took 1.5-1.7x the CPU of the same task in a plain process (0.75-0.85 against
+    0.48-0.52 s, ``docs/cluster.md``). The BLAS and OpenMP thread settings (1) are kept; a value
+    the user exports still reaches the workers by inheritance.
+    """
+    import dask
+
+    env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", default={}) or {})
+    for name in DROPPED_WORKER_ENVIRON:
+        env.pop(name, None)
+    return env
+
+
 @contextlib.contextmanager
 def dask_client(scheduler: str | None, workers: int | None) -> Iterator[Any]:
     """Yield a ``dask.distributed.Client`` of the cluster at ``scheduler`` or a local one.
@@ -133,6 +155,7 @@ def dask_client(scheduler: str | None, workers: int | None) -> Iterator[Any]:
     """
     check_cluster_options(scheduler, workers)
     try:
+        import dask
         from dask.distributed import Client, LocalCluster
     except ImportError as err:
         raise MissingExtraError(
@@ -162,7 +185,10 @@ def dask_client(scheduler: str | None, workers: int | None) -> Iterator[Any]:
             # Ctrl-C never reaches a worker (it would print a traceback each): the parent
             # handles it and shuts the cluster down. SIGTERM and SIGHUP stay unblocked: they
             # end a worker silently by their default action.
-            with spawn_with_signals_blocked({signal.SIGINT}):
+            with (
+                spawn_with_signals_blocked({signal.SIGINT}),
+                dask.config.set({"distributed.nanny.pre-spawn-environ": worker_environ()}),
+            ):
                 cluster = stack.enter_context(
                     LocalCluster(
                         n_workers=workers,
