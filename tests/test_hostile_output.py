@@ -385,6 +385,38 @@ def test_a_channel_only_in_the_summary_is_kept(est_log: Path, tmp_path: Path) ->
     assert summary.schemas[ch.schema_id].name == "late"
 
 
+@pytest.mark.parametrize("batch", ["1000", "2"])
+def test_summary_only_channels_of_tdoa_topics_change_nothing(
+    tmp_path: Path, batch: str
+) -> None:
+    """Message-less channels on topics tdoa writes, in the summary only, neither suppress a
+    chain nor double a topic, however many segments the pass has (they are merged into the
+    output's channel of that topic; a summary-only /late is still kept)."""
+    raw = tmp_path / "raw.mcap"
+    r = cli(*("simulate", "--windows", "6", "-k", "4", "--gnbs", "5", "--seed", "5"), "-o", str(raw))
+    assert r.exit_code == 0, r.stderr
+
+    def late(w: Writer) -> None:
+        sid = w.register_schema("tdoa.PositionEstimate", "jsonschema", b"{}")
+        w.register_channel("/tdoa/estimate/z", "json", sid, {})
+        w.register_channel("/tdoa/estimate/latest", "json", sid, {})
+        tf = w.register_schema("foxglove.FrameTransform", "jsonschema", b"{}")
+        w.register_channel("/tf", "json", tf, {})
+        w.register_channel("/late", "json", w.register_schema("late", "jsonschema", b"{}"), {})
+
+    src = rewrite(raw, tmp_path / "late.mcap", extra=late, chunk_size=1)
+    out = tmp_path / "out.mcap"
+    r = cli("denoise", str(src), "-f", "es", "--name", "z", "--batch-windows", batch, "-o", str(out))
+    assert r.exit_code == 0, r.stderr
+    assert "latest 6/6 solved, z 6/6 solved" in r.stderr
+    with open(out, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+    assert summary is not None
+    topics = [c.topic for c in summary.channels.values()]
+    assert sorted(set(topics)) == sorted(topics)  # one channel per topic
+    assert {"/late", "/tf", "/tdoa/estimate/latest", "/tdoa/estimate/z"} <= set(topics)
+
+
 def test_runtime_limit_on_a_named_input_names_the_file(
     est_log: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

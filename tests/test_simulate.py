@@ -620,7 +620,10 @@ def test_a_complete_batch_pass_leaves_the_summary_of_the_summary_pass(
     cfg = SimConfig(n_windows=n_windows, hop=hop, seed=n_windows)
     alone = Simulation(cfg).summary()
     sim = Simulation(cfg)
-    batches = sim.batches(chunk)
+    for _ in sim.batches(chunk):  # not asked for: no summary
+        pass
+    assert sim._summary is None
+    batches = sim.batches(chunk, summarise=True)
     next(batches)
     assert sim._summary is None  # not before the pass is complete
     for _ in batches:

@@ -693,6 +693,8 @@ class InputLog:
     path: str
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
+    #: ids of the channels only the summary section defines (yielded after the data section)
+    summary_only: set[int] = field(default_factory=set)
     header: Header | None = None
     _stream: BinaryIO | None = None
     _hasher: _HashingReader | None = None
@@ -803,6 +805,8 @@ class InputLog:
 
         Reads on through the summary to the footer so that a truncated file is an error (after
         its complete records were yielded: callers must not commit output before the pass ends).
+        Then the schemas and channels that only the summary section defines (ids in
+        :attr:`summary_only`), so that a copy keeps them.
         """
         assert self._hasher is not None
         if self._size == 0:
@@ -897,20 +901,24 @@ class InputLog:
             raise LogFormatError(f"{self.name}: {self._truncated_at()}")
 
     def _summary_only(self, records: list[Schema | Channel]) -> Iterator[Schema | Channel]:
-        """Yield the summary's schemas and channels that the data section did not define."""
+        """Yield the summary's schemas and channels that the data section did not define.
+
+        Schemas first, whatever their order in the summary. A summary-only channel that refers
+        to a schema defined nowhere carries no message and cannot be copied: it is left out
+        (a file whose data section is intact stays readable).
+        """
         for record in records:
-            if isinstance(record, Schema):
-                if record.id not in self.schemas:
-                    self.schemas[record.id] = record
-                    yield record
-            elif record.id not in self.channels:
-                if record.schema_id != 0 and record.schema_id not in self.schemas:
-                    raise LogFormatError(
-                        f"{self.name}: channel {record.topic!r} refers to schema "
-                        f"{record.schema_id}, which the file does not define"
-                    )
-                self.channels[record.id] = record
+            if isinstance(record, Schema) and record.id not in self.schemas:
+                self.schemas[record.id] = record
                 yield record
+        for record in records:
+            if not isinstance(record, Channel) or record.id in self.channels:
+                continue
+            if record.schema_id != 0 and record.schema_id not in self.schemas:
+                continue
+            self.channels[record.id] = record
+            self.summary_only.add(record.id)
+            yield record
 
     def _truncated_at(self) -> str:
         end = self._size if self._size is not None else self.bytes_read
@@ -1222,7 +1230,11 @@ class OutputLog:
         elif isinstance(record, Schema):
             self.copy_schema(record)
         elif isinstance(record, Channel):
-            self.copy_channel(record, source.schemas)
+            if record.id in source.summary_only and record.topic in self._topics:
+                # a message-less channel of a topic the output has: one channel, nothing lost
+                self._channel_map[record.id] = self._topics[record.topic]
+            else:
+                self.copy_channel(record, source.schemas)
         elif isinstance(record, Metadata):
             self._start()
             self._writer.add_metadata(record.name, dict(record.metadata))

@@ -144,7 +144,7 @@ def simulate_to_log(
         write_deployment(out, dep, sim.config.t0_ns)
         n = 0
         tally = ContentsTally(deployment=dep)
-        for batch in sim.batches(chunk_windows):
+        for batch in sim.batches(chunk_windows, summarise=True):
             n += write_windows(out, dep, batch, tally)
             if progress is not None:
                 progress(n, sim.n_windows)

@@ -718,13 +718,16 @@ class Simulation:
             blk = gen.block()
             yield blk if blk.start + len(blk) <= total else blk.slice(blk.start, total)
 
-    def batches(self, chunk_windows: int = 4096, *, every: int = 1) -> Iterator[WindowBatch]:
+    def batches(
+        self, chunk_windows: int = 4096, *, every: int = 1, summarise: bool = False
+    ) -> Iterator[WindowBatch]:
         """Yield the run's windows in time order, ``chunk_windows`` windows per batch.
 
         The last batch may be shorter. Memory is bounded by the chunk size; the arrays do not depend on it.
-        Each call starts a fresh, identical pass; a complete pass of every window (``every`` 1)
-        also leaves :meth:`summary` computed, so a log's writer simulates the run once, not
-        twice.
+        Each call starts a fresh, identical pass. With ``summarise``, a complete pass of every
+        window (``every`` 1) also leaves :meth:`summary` computed, so a log's writer simulates
+        the run once, not twice (off by default: about 9 % of the occasions' cost, which a
+        study's deployments do not need).
 
         ``every`` > 1 yields only the first window of every ``every`` (windows ``0, every,
         2 every, ...``; ``chunk_windows`` still counts all windows, so a batch holds
@@ -744,7 +747,7 @@ class Simulation:
         total = cfg.n_occasions
         # the summary comes with a complete pass (the blocks of :meth:`occasions`, in order);
         # a pass with every > 1 leaves the unused occasions' channel uncomputed
-        acc = _RunSummary(cfg) if self._summary is None and e == 1 else None
+        acc = _RunSummary(cfg) if summarise and self._summary is None and e == 1 else None
         for w0 in range(0, cfg.n_windows, int(chunk_windows)):
             w1 = min(w0 + int(chunk_windows), cfg.n_windows)
             w = np.arange(-(-w0 // e) * e, w1, e, dtype=np.int64)
