@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -245,6 +246,17 @@ def test_real_flight_tracks_nearly_every_window(tmp_path: Path) -> None:
     assert rows["track"]["err_3d_m_median"] < 0.5
 
 
+def _assert_same_track(fa: Any, pa: Any, fb: Any, pb: Any) -> None:
+    """Fixes (positions, covariances, velocities) and bounds ``pa``/``pb`` agree to 1e-9."""
+    for xa, xb in (
+        (fa.position_m, fb.position_m),
+        (fa.covariance_m2, fb.covariance_m2),
+        (fa.velocity_mps, fb.velocity_mps),
+        (pa, pb),
+    ):
+        np.testing.assert_allclose(xa, xb, rtol=1e-9, atol=1e-12)
+
+
 @pytest.mark.parametrize("kind", ["toa", "rstd"])
 @pytest.mark.parametrize("hop", [0, 2])
 def test_the_one_mode_fast_path_equals_the_general_step(kind: str, hop: int) -> None:
@@ -289,13 +301,7 @@ def test_the_one_mode_fast_path_equals_the_general_step(kind: str, hop: int) -> 
     for (fa, pa), (fb, pb) in zip(f_fast, f_slow, strict=True):
         np.testing.assert_array_equal(fa.status, fb.status)
         np.testing.assert_array_equal(fa.n_used, fb.n_used)
-        for xa, xb in (
-            (fa.position_m, fb.position_m),
-            (fa.covariance_m2, fb.covariance_m2),
-            (fa.velocity_mps, fb.velocity_mps),
-            (pa, pb),
-        ):
-            np.testing.assert_allclose(xa, xb, rtol=1e-9, atol=1e-12)
+        _assert_same_track(fa, pa, fb, pb)
 
 
 @pytest.mark.parametrize("p", [0.5, 0.9, 0.95, 0.99, 0.997, 0.999, 0.9999, 0.999999])
@@ -355,10 +361,4 @@ def test_the_fast_path_gates_an_outlier_itself(kind: str) -> None:
     assert g_slow == c_slow.instances
     np.testing.assert_array_equal(f_fast.n_used, f_slow.n_used)
     assert (f_fast.n_used[hit] < f_fast.n_used.max()).all()
-    for xa, xb in (
-        (f_fast.position_m, f_slow.position_m),
-        (f_fast.covariance_m2, f_slow.covariance_m2),
-        (f_fast.velocity_mps, f_slow.velocity_mps),
-        (p_fast, p_slow),
-    ):
-        np.testing.assert_allclose(xa, xb, rtol=1e-9, atol=1e-12)
+    _assert_same_track(f_fast, p_fast, f_slow, p_slow)

@@ -624,8 +624,8 @@ class _Annotator:
         add(cid, t_ns[pick], [trail[i] for i in pick.tolist()])
         frame = UAV_FRAME_PREFIX + track_id
         if self.source is not None:  # one /tf channel, also when the input has one already
-            for cid, ch in list(self.source.channels.items()):
-                if ch.topic == TOPIC_FOX_TF and cid not in self.source.summary_only:
+            for ch in self.source.data_channels():
+                if ch.topic == TOPIC_FOX_TF:
                     out.copy_channel(ch, self.source.schemas)
         cid = out.channel(TOPIC_FOX_TF, "foxglove.FrameTransform")
         add(cid, t_ns, foxglove.frame_transform_batch(t_ns, "enu", frame, pos_m))
@@ -698,11 +698,8 @@ def denoise(
         pending: list[tuple[int, int, int, bytes]] = []
         tally = ContentsTally()
         for seg in read_segments(log, batch_windows=opts.batch_windows, summary=summ, truth=truth):
-            # every channel so far (a superset of the channels of the messages read so far);
-            # the summary-only ones come at the end and carry nothing, so they never count
-            for cid, ch in log.channels.items():
-                if cid not in log.summary_only:
-                    ann.in_topics.add(ch.topic)
+            # every channel so far (a superset of the channels of the messages read so far)
+            ann.in_topics.update(ch.topic for ch in log.data_channels())
             new: list[tuple[int, int, int, dict[str, Any]]] = []
             for batch in seg.batches:
                 assert seg.deployment is not None

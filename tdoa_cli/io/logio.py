@@ -900,6 +900,13 @@ class InputLog:
         if not got_footer:
             raise LogFormatError(f"{self.name}: {self._truncated_at()}")
 
+    def data_channels(self) -> list[Channel]:
+        """Return the channels read so far that the data section defines (not :attr:`summary_only`).
+
+        A summary-only channel carries no message: it never counts as a topic the input has.
+        """
+        return [ch for cid, ch in self.channels.items() if cid not in self.summary_only]
+
     def _summary_only(self, records: list[Schema | Channel]) -> Iterator[Schema | Channel]:
         """Yield the summary's schemas and channels that the data section did not define.
 
