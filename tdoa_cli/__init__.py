@@ -3,11 +3,10 @@
 The core library (everything but :mod:`tdoa_cli.cli`) imports without click or rich.
 """
 
-from importlib.metadata import PackageNotFoundError, version
-
-try:
-    __version__ = version("tdoa-cli")
-except PackageNotFoundError:  # running from a source tree that is not installed
-    __version__ = "0.0.0+unknown"
+#: The version, in one place: ``pyproject.toml`` reads it from here (``[tool.setuptools.dynamic]``,
+#: without importing the package), so the installed metadata and every output's ``tdoa_version``
+#: agree. A literal rather than ``importlib.metadata.version``, which costs every ``tdoa`` process
+#: about 40 ms of imports (``email``, the metadata finders) before it does anything.
+__version__ = "0.1.0"
 
 __all__ = ["__version__"]

@@ -261,3 +261,20 @@ def test_enu_cov_to_locationfix_row_major_and_symmetric() -> None:
 def test_bad_covariance_shape_raises() -> None:
     with pytest.raises(ConfigError, match="cov_m2"):
         enu_cov_to_locationfix(np.zeros((3, 2)))
+
+
+def test_pymap3d_is_imported_at_the_first_conversion_only() -> None:
+    """The writers import geodesy; pymap3d (and its date parser) loads only when a log converts."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "import tdoa_cli.io.foxglove, tdoa_cli.analysis.denoise, tdoa_cli.model.geodesy as g\n"
+        "from tdoa_cli.model.batch import Origin\n"
+        "before = 'pymap3d' in sys.modules\n"
+        "e, n, u = g.geodetic_to_enu(55.001, 5.0, 200.0, Origin(55.0, 5.0, 200.0))\n"
+        "print(before, 'pymap3d' in sys.modules, round(float(n), 1))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert r.stdout.split() == ["False", "True", "111.3"]

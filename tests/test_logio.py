@@ -295,6 +295,17 @@ def test_help_describes_every_option() -> None:
     assert r.exit_code == 0 and "tdoa" in r.output
 
 
+def test_version_is_the_installed_distributions() -> None:
+    """The package's one version literal is what pip installed and what ``--version`` prints."""
+    from importlib.metadata import version
+
+    import tdoa_cli
+
+    assert version("tdoa-cli") == tdoa_cli.__version__
+    r = CliRunner().invoke(main, ["--version"])
+    assert r.exit_code == 0 and tdoa_cli.__version__ in r.output
+
+
 def _read_all(path: str) -> None:
     with open_input(path) as log:
         for _ in log.records():

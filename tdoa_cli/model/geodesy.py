@@ -4,7 +4,10 @@ The ENU frame of ``tdoa`` (:class:`tdoa_cli.model.batch.Origin`) is the East-Nor
 WGS-84 origin: x east, y north, z along the ellipsoid normal, metres. Conversions go through
 Earth-centred Earth-fixed (ECEF) coordinates (EPSG Guidance Note 7-2, methods 9602
 "Geographic/geocentric conversions" and 9836 "Geocentric/topocentric conversions"), computed by
-``pymap3d``. Heights are ellipsoidal (above the WGS-84 ellipsoid), not above mean sea level.
+``pymap3d``, imported at the first conversion (most runs never convert: a log without a WGS-84
+origin writes no geodetic output, and every ``tdoa`` process would otherwise pay the ~25 ms import of
+pymap3d and the date parser it loads). Heights are ellipsoidal (above the WGS-84 ellipsoid), not
+above mean sea level.
 
 All functions are vectorised: inputs broadcast against each other (any shape), outputs are float64
 arrays of the broadcast shape.
@@ -12,10 +15,12 @@ arrays of the broadcast shape.
 
 from __future__ import annotations
 
+import functools
 import math
+from types import ModuleType
+from typing import Any
 
 import numpy as np
-import pymap3d
 from numpy.typing import ArrayLike, NDArray
 
 from tdoa_cli.errors import ConfigError
@@ -23,8 +28,16 @@ from tdoa_cli.model.batch import Origin
 
 FloatArray = NDArray[np.float64]
 
-#: The WGS-84 ellipsoid (a = 6378137 m, 1/f = 298.257223563), passed explicitly to pymap3d.
-WGS84 = pymap3d.Ellipsoid.from_name("wgs84")
+
+@functools.cache
+def _pymap3d() -> tuple[ModuleType, Any]:
+    """Return ``pymap3d`` and its WGS-84 ellipsoid, importing it on the first call.
+
+    The ellipsoid (a = 6378137 m, 1/f = 298.257223563) is passed explicitly to every conversion.
+    """
+    import pymap3d
+
+    return pymap3d, pymap3d.Ellipsoid.from_name("wgs84")
 
 __all__ = [
     "check_origin",
@@ -68,14 +81,15 @@ def geodetic_to_enu(
     lat = np.asarray(lat_deg, dtype=np.float64)
     if np.any(np.abs(lat) > 90.0):
         raise ConfigError("lat_deg must be in [-90, 90]")
-    e, n, u = pymap3d.geodetic2enu(
+    pm, wgs84 = _pymap3d()
+    e, n, u = pm.geodetic2enu(
         lat,
         np.asarray(lon_deg, dtype=np.float64),
         np.asarray(h_m, dtype=np.float64),
         o.latitude_deg,
         o.longitude_deg,
         o.height_m,
-        ell=WGS84,
+        ell=wgs84,
     )
     return _f64(e), _f64(n), _f64(u)
 
@@ -89,14 +103,15 @@ def enu_to_geodetic(
     broadcast; returns ``(lat_deg, lon_deg, h_m)``, float64 arrays, longitude in (-180, 180].
     """
     o = check_origin(origin)
-    lat, lon, h = pymap3d.enu2geodetic(
+    pm, wgs84 = _pymap3d()
+    lat, lon, h = pm.enu2geodetic(
         np.asarray(e_m, dtype=np.float64),
         np.asarray(n_m, dtype=np.float64),
         np.asarray(u_m, dtype=np.float64),
         o.latitude_deg,
         o.longitude_deg,
         o.height_m,
-        ell=WGS84,
+        ell=wgs84,
     )
     return _f64(lat), _f64(lon), _f64(h)
 
