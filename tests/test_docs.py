@@ -56,20 +56,29 @@ def test_the_static_command_table_matches_the_command_modules() -> None:
 
 
 def test_help_imports_neither_numpy_nor_the_library() -> None:
+    """Every help screen, shown in one fresh interpreter one after the other, imports nothing heavy.
+
+    ``sys.modules`` only grows, so the heavy modules present after each screen include everything
+    that screen imported: a screen that loads NumPy shows at its own line, as it would alone.
+    """
+    import json
     import subprocess
     import sys
 
-    for args in (["--help"], *([c, "--help"] for c in sorted(_commands()))):
-        code = (
-            "import sys\n"
-            "from tdoa_cli.cli.main import main\n"
-            "try:\n"
-            f"    main({args!r})\n"
-            "except SystemExit:\n"
-            "    pass\n"
-            "heavy = sorted(m for m in ('numpy', 'scipy', 'mcap', 'tdoa_cli.estimation',"
-            " 'tdoa_cli.analysis', 'tdoa_cli.io.logio') if m in sys.modules)\n"
-            "print(heavy, file=sys.stderr)\n"
-        )
-        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-        assert r.stderr.strip().splitlines()[-1] == "[]", (args, r.stderr)
+    screens = [["--help"], *([c, "--help"] for c in sorted(_commands()))]
+    code = (
+        "import json, sys\n"
+        "from tdoa_cli.cli.main import main\n"
+        f"for args in {screens!r}:\n"
+        "    try:\n"
+        "        main(args)\n"
+        "    except SystemExit:\n"
+        "        pass\n"
+        "    heavy = sorted(m for m in ('numpy', 'scipy', 'mcap', 'tdoa_cli.estimation',"
+        " 'tdoa_cli.analysis', 'tdoa_cli.io.logio') if m in sys.modules)\n"
+        "    print(json.dumps([args, heavy]), file=sys.stderr)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    seen = [json.loads(line) for line in r.stderr.splitlines() if line.startswith('[["')]
+    assert [args for args, _ in seen] == screens, r.stderr
+    assert all(heavy == [] for _, heavy in seen), seen
