@@ -145,6 +145,27 @@ def transition(dt_s: float, q: float) -> tuple[FloatArray, FloatArray]:
     return f, q * _unit_q(dt_s)
 
 
+def _transitions(dt_s: FloatArray, q: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """``F`` and ``Q`` of :func:`transition` for every step ``dt_s`` [L] with PSD ``q`` [L].
+
+    The same entries as :func:`transition` (``dt``, ``q dt^3 / 3``, ``q dt^2 / 2``, ``q dt``),
+    ``[L,6,6]`` each, without a Python call per step.
+    """
+    n = dt_s.shape[0]
+    f = np.zeros((n, 6, 6))
+    qm = np.zeros((n, 6, 6))
+    d = np.arange(3)
+    f[:, np.arange(6), np.arange(6)] = 1.0
+    f[:, d, d + 3] = dt_s[:, None]
+    q3 = (q * (dt_s**3 / 3))[:, None]
+    q2 = (q * (dt_s**2 / 2))[:, None]
+    qm[:, d, d] = q3
+    qm[:, d, d + 3] = q2
+    qm[:, d + 3, d] = q2
+    qm[:, d + 3, d + 3] = (q * dt_s)[:, None]
+    return f, qm
+
+
 def measurement_model(
     p: FloatArray,
     anchors_m: FloatArray,
@@ -243,6 +264,9 @@ _EYES: dict[int, FloatArray] = {}  # I_3 stacked S times (a same-shape add is ch
 #: ``b`` in its column 3 and the anchor differences are one affine product.
 _I13 = (np.array([0, 1, 2, 7, 8, 9]), np.array([4, 5, 6, 10, 11, 12]))
 _IX13 = (np.ix_(_I13[0], _I13[0]), np.ix_(_I13[1], _I13[1]))
+#: flat indices into the joint ``P`` [13,13] of the upper triangle (:data:`_TRI`) of the track's
+#: and of the bound's covariance: what the smoother records (:class:`History`), in one ``take``
+_TRI13 = tuple(ix[_TRI[0]] * 13 + ix[_TRI[1]] for ix in _I13)
 
 
 def _affine_selection(anchors_m: FloatArray, rolled: bool = False) -> FloatArray:
@@ -532,6 +556,7 @@ class Tracker:
         #: use the one-mode fast path (:meth:`_fast`) where it applies (False: tests compare)
         self.use_fast = True
         self._max_var = self.cfg.max_position_sigma_m**2
+        self._q_one = float(self.mu0 @ self.psds)  # the recorded PSD of the one mode (CV)
         #: the joint 13-state ``(x, P)`` of the one-mode fast path while it is current (then
         #: ``xa``, ``Pa`` are stale; :meth:`_sync` writes them back)
         self._j13: tuple[FloatArray, FloatArray] | None = None
@@ -994,12 +1019,21 @@ class Tracker:
         self.t_s = t_s
         if has_bound:
             self.b_t = t_s
+            if self.b_history is not None:
+                self.b_history.append((t_s, p.take(_TRI13[1])))
         fb.cur = dst
         self._j13 = (x, p)
         if not p.item(0) + p.item(14) + p.item(28) <= self._max_var:
             self._sync()
             self.counts.reinit_divergence += 1
             self._deactivate()
+        elif self.history is not None:  # what _record keeps of the one mode
+            h = self.history
+            h.t_s.append(t_s)
+            h.segment.append(self.segment)
+            h.x.append(x.take(_I13[0]))
+            h.p_tri.append(p.take(_TRI13[0]))
+            h.q.append(self._q_one)
         return used
 
     def _fast_gate(
@@ -1142,7 +1176,7 @@ class Tracker:
         n_used = np.zeros(b, dtype=np.int64)
         w4_all = np.repeat(w_all[..., None], 4, axis=3) if self.m == 1 else None
         step = self._step
-        fast = self.use_fast and self.m == 1 and self.history is None and self.b_history is None
+        fast = self.use_fast and self.m == 1
         if fast:
             b7_all = np.zeros((b, k, 7, 7))
             b7_all[:, :, 4:7, 4:7] = blk_all[:, :, 1, :3, :3]
@@ -1321,20 +1355,35 @@ def rts_smooth(
     The means ``x`` are [S,6], the covariances ``p`` [S,6,6] at times ``t_s`` [S]; steps of
     different ``segment`` are not linked. ``q``: the white-acceleration PSD, one for all steps or
     one per step ``[S]`` (that of the step to the next).
+
+    What does not depend on the smoothed states (each step's ``F``, ``Q``, predicted mean and
+    covariance, and the gain ``C = P_f F^T P_p^-1``) is computed for all steps at once; the
+    backward pass is then two products per step.
     """
     xs = x.copy()
     ps = p.copy()
-    qa = np.broadcast_to(np.asarray(q, dtype=np.float64), (len(t_s),))
-    for i in range(len(t_s) - 2, -1, -1):
-        if segment[i] != segment[i + 1]:
-            continue
-        f, qm = transition(float(t_s[i + 1] - t_s[i]), float(qa[i]))
-        xp = f @ x[i]
-        pp = f @ p[i] @ f.T + qm
-        c = np.linalg.solve(pp, f @ p[i]).T  # P_f F^T P_p^-1 (P_p symmetric)
-        xs[i] = x[i] + c @ (xs[i + 1] - xp)
-        ps[i] = p[i] + c @ (ps[i + 1] - pp) @ c.T
-        ps[i] = 0.5 * (ps[i] + ps[i].T)
+    n = len(t_s)
+    if n < 2:
+        return xs, ps
+    qa = np.broadcast_to(np.asarray(q, dtype=np.float64), (n,))
+    seg = np.asarray(segment)
+    link = np.flatnonzero(seg[:-1] == seg[1:])  # steps i linked to i + 1
+    if link.size == 0:
+        return xs, ps
+    t = np.asarray(t_s, dtype=np.float64)
+    f, qm = _transitions(t[link + 1] - t[link], qa[link])
+    xl, pl = x[link], p[link]
+    fp = f @ pl
+    xp = (f @ xl[:, :, None])[..., 0]
+    pp = fp @ f.transpose(0, 2, 1) + qm
+    c = _solve_np(pp, fp).transpose(0, 2, 1)  # P_f F^T P_p^-1 (P_p symmetric)
+    ct = c.transpose(0, 2, 1)
+    dot = np.dot
+    for j, i in zip(range(link.size - 1, -1, -1), link[::-1].tolist(), strict=True):
+        cj = c[j]
+        xs[i] = xl[j] + dot(cj, xs[i + 1] - xp[j])
+        pi = pl[j] + dot(dot(cj, ps[i + 1] - pp[j]), ct[j])
+        ps[i] = 0.5 * (pi + pi.T)
     return xs, ps
 
 
