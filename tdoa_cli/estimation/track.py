@@ -363,13 +363,21 @@ try:  # the LAPACK gufunc behind np.linalg.solve without its Python wrapper (~20
     from numpy.linalg import _umath_linalg
 
     _GUFUNC_SOLVE = _umath_linalg.solve
+    _GUFUNC_SLOGDET = _umath_linalg.slogdet
 
     def _solve(a: FloatArray, b: FloatArray) -> FloatArray:
         return np.asarray(_GUFUNC_SOLVE(a, b, signature="dd->d"), dtype=np.float64)
 
+    def _logdet(a: FloatArray) -> FloatArray:
+        return np.asarray(_GUFUNC_SLOGDET(a, signature="d->dd")[1], dtype=np.float64)
+
     _solve(np.eye(3)[None], np.ones((1, 3, 4)))
+    _logdet(np.eye(3)[None])
 except (ImportError, AttributeError, TypeError):  # pragma: no cover - other NumPy builds
     _solve = _solve_np
+
+    def _logdet(a: FloatArray) -> FloatArray:
+        return np.asarray(np.linalg.slogdet(a)[1], dtype=np.float64)
 
 
 class _Linear:
@@ -487,12 +495,12 @@ def _info_update(
         eye = _EYES[a.shape[0]] = np.tile(_EYE3, (a.shape[0], 1, 1))
     a += eye
     z = _solve(a, yb)  # [(I + Y Ppp)^-1 Y | (I + Y Ppp)^-1 b]
-    lik = None
-    if likelihood:
-        m = likelihood
-        quad = (yb[:m, :, 3] * (ppp[:m] @ z[:m, :, 3:])[..., 0]).sum(axis=1)
-        lik = 0.5 * quad - 0.5 * np.linalg.slogdet(a[:m])[1]
     t = p[:, :, :3] @ z  # [P E (I + Y Ppp)^-1 Y | gain b]
+    lik = None
+    if likelihood:  # rows :3 of the gain column are P_pp (I + Y P_pp)^-1 b
+        m = likelihood
+        quad = (yb[:m, :, 3] * t[:m, :3, 3]).sum(axis=1)
+        lik = 0.5 * quad - 0.5 * _logdet(a[:m])
     # the rows E^T P, not (P E)^T: with these the antisymmetric part of the rounding errors is
     # damped like the covariance itself; with (P E)^T it grew to 1e9 in a few thousand steps
     # on the real UWB flight. Symmetrised where it is output (Tracker.run, the history).
@@ -522,6 +530,8 @@ class Tracker:
         self.gate = self.cfg.gate_chi2
         self.psds = self.cfg.psds
         self.m = int(self.psds.size)
+        if self.m > 2:  # the IMM's mixing and mode update are written for two modes
+            raise ConfigError(f"the IMM has two modes, got {self.m} PSDs")
         self._psd_all = np.append(self.psds, self.cfg.accel_psd_m2ps3)
         tau = np.asarray(self.cfg.imm_sojourn_s, dtype=np.float64)[: self.m]
         self.mu0 = tau / tau.sum() if self.m > 1 else np.ones(1)
@@ -642,28 +652,44 @@ class Tracker:
             return
         kt, ft, qs, pi = self._fq_of(dt)
         xa, pa = self.xa, self.Pa
-        if self.m > 1 and self.active:  # IMM mixing (Blom & Bar-Shalom 1988)
-            m = self.m
-            x, p = xa[:m], pa[:m]
-            c = self.mu @ pi
-            w = pi * self.mu[:, None] / np.maximum(c, 1e-300)[None, :]  # w[i, j] = P(i | j)
-            x0 = w.T @ x
-            d = x[None, :, :] - x0[:, None, :]  # [j, i, 6]
-            p0 = np.einsum("ij,iab->jab", w, p) + np.einsum("ij,jia,jib->jab", w, d, d)
-            xa = np.concatenate([x0, xa[m:]])
-            pa = np.concatenate([p0, pa[m:]])
-            self.mu = c
         s = pa.shape[0]
+        if self.m > 1 and self.active:  # IMM mixing (Blom & Bar-Shalom 1988), two modes
+            # w[i, j] = P(mode i before | mode j now) = pi_ij mu_i / c_j, c = mu pi (the
+            # predicted mode probabilities). Mode j starts from x0_j = w_0j x_0 + w_1j x_1 and
+            # P0_j = sum_i w_ij (P_i + (x_i - x0_j)(x_i - x0_j)^T) = w_0j P_0 + w_1j P_1 +
+            # w_0j w_1j D with D = (x_0 - x_1)(x_0 - x_1)^T (x_0 - x0_j = w_1j (x_0 - x_1),
+            # x_1 - x0_j = -w_0j (x_0 - x_1), w_0j + w_1j = 1): one [3,4] x [4,36] product
+            # of the slots and D (the bound's slot kept), then the prediction
+            (p00, p01), (p10, p11) = pi.tolist()
+            mu0, mu1 = self.mu.tolist()
+            c0 = mu0 * p00 + mu1 * p10
+            c1 = mu0 * p01 + mu1 * p11
+            d0, d1 = max(c0, 1e-300), max(c1, 1e-300)
+            w00, w10, w01, w11 = p00 * mu0 / d0, p10 * mu1 / d0, p01 * mu0 / d1, p11 * mu1 / d1
+            dx = xa[0] - xa[1]
+            stack = np.concatenate((pa.reshape(s, 36), np.multiply.outer(dx, dx).reshape(1, 36)))
+            mix_x = np.array([[w00, w10, 0.0], [w01, w11, 0.0], [0.0, 0.0, 1.0]])
+            mix_p = np.array(
+                [[w00, w10, 0.0, w00 * w10], [w01, w11, 0.0, w01 * w11], [0.0, 0.0, 1.0, 0.0]]
+            )
+            self.xa = mix_x.dot(xa).dot(ft)
+            self.Pa = mix_p.dot(stack).dot(kt).reshape(s, 6, 6) + qs
+            self.mu = np.array([c0, c1])
+            return
         self.xa = xa.dot(ft)
         self.Pa = pa.reshape(s, 36).dot(kt).reshape(s, 6, 6) + qs
 
     def _merged(self) -> tuple[FloatArray, FloatArray]:
         if self.m == 1:
             return self.xa[0], self.Pa[0]
-        x, p = self.xa[: self.m], self.Pa[: self.m]
-        xm = self.mu @ x
-        d = x - xm
-        return xm, np.einsum("m,mab->ab", self.mu, p) + np.einsum("m,ma,mb->ab", self.mu, d, d)
+        # two modes: the spread sum_i mu_i (x_i - xm)(x_i - xm)^T is mu_0 mu_1 D (see _predict)
+        mu0, mu1 = self.mu.tolist()
+        xa = self.xa
+        dx = xa[0] - xa[1]
+        stack = np.concatenate(
+            (self.Pa[:2].reshape(2, 36), np.multiply.outer(dx, dx).reshape(1, 36))
+        )
+        return self.mu.dot(xa[:2]), np.array([mu0, mu1, mu0 * mu1]).dot(stack).reshape(6, 6)
 
     def _gate(
         self,
@@ -845,10 +871,13 @@ class Tracker:
             self.xa, self.Pa, lik = _info_update(
                 self.xa, self.Pa, blk[:, :3, :], m if upd and m > 1 else 0
             )
-            if lik is not None:
-                lw = lik - 0.5 * blk[:m, 3, 3]
-                mu = self.mu * np.exp(lw - lw.max())
-                self.mu = mu / mu.sum()
+            if lik is not None:  # two modes
+                l0, l1 = (lik - 0.5 * blk[:m, 3, 3]).tolist()
+                top = max(l0, l1)
+                mu0, mu1 = self.mu.tolist()
+                e0, e1 = mu0 * math.exp(l0 - top), mu1 * math.exp(l1 - top)
+                tot = e0 + e1
+                self.mu = np.array([e0 / tot, e1 / tot])
             if has_bound:
                 self.b_t = t_s
                 if self.b_history is not None:
