@@ -255,7 +255,6 @@ class History:
 
 
 _EYE3 = np.eye(3)
-_ONES3 = np.ones(3)
 _XYZ = np.array([1.0, 1.0, 1.0, 0.0])
 _EYES: dict[int, FloatArray] = {}  # I_3 stacked S times (a same-shape add is cheaper)
 #: The one-mode tracker's joint state (:meth:`Tracker._fast`): the track's and the bound's state
@@ -412,11 +411,62 @@ class _Linear:
         # joint 13-state, whose dummy entry 3 holds 1: row c * N + n gives p_c - a_nc
         self.sel_a = _affine_selection(self.col_a, rolled=True)
         self.sel_b = None if self.col_b is None else _affine_selection(self.col_b)
+        # the IMM's two modes (:meth:`modes`): the same rolled differences, from the modes'
+        # states [2,6] by one product with ``S6`` [6,9N] (rows 3..5, the velocity, zero) plus
+        # ``-a`` (the dummy's column of ``sel_a``), into buffers kept here
+        self.s6 = np.zeros((6, 9 * n))
+        self.s6[:3] = self.sel_a[:, :3].T
+        self.neg_a9 = self.sel_a[:, 3].copy()
+        self.neg_b9: FloatArray | None = None
+        if self.col_b is not None:
+            self.neg_b9 = _affine_selection(self.col_b, rolled=True)[:, 3].copy()
+        self.d9 = np.empty((2, 9 * n))
+        self.e9 = np.empty((2, 9 * n))
+        self.r3 = np.empty((2, 3 * n))
+        self.rb3 = np.empty((2, 3 * n))
+        self.gt = np.empty((2, 4 * n))
+        self.gt3 = self.gt.reshape(2, 4, n)
+
+    def modes(self, x2: FloatArray, meas: FloatArray, ref: int) -> FloatArray:
+        """``[H | nu]^T`` ``[2,4,N]`` of every column at the positions of two states ``x2`` [2,6].
+
+        Rows 0..2: the position Jacobian's columns (``H^T``), row 3 the innovation; ``meas`` [N]
+        holds finite values (zeros where unused); RSTD columns are ``d_n - d_ref`` (the
+        reference column is then zero). The ranges are two ``hypot`` of the rolled differences
+        (as in :meth:`Tracker._fast`), so the three copies of each range divide ``H^T`` without
+        broadcasting. The result is a buffer of this object, valid until the next call.
+        """
+        n, n3 = self.n, 3 * self.n
+        d9, r3, gt = self.d9, self.r3, self.gt
+        np.dot(x2, self.s6, out=d9)
+        np.add(d9, self.neg_a9, out=d9)
+        np.hypot(d9[:, :n3], d9[:, n3 : 2 * n3], out=r3)
+        np.hypot(r3, d9[:, 2 * n3 :], out=r3)
+        h = gt[:, :n3]
+        np.divide(d9[:, :n3], r3, out=h)
+        r = r3[:, :n]
+        if self.kind == "toa":
+            np.subtract(meas, r, out=gt[:, n3:])
+        elif self.kind == "pair":
+            assert self.neg_b9 is not None
+            e9, rb3 = self.e9, self.rb3
+            np.dot(x2, self.s6, out=e9)
+            np.add(e9, self.neg_b9, out=e9)
+            np.hypot(e9[:, :n3], e9[:, n3 : 2 * n3], out=rb3)
+            np.hypot(rb3, e9[:, 2 * n3 :], out=rb3)
+            h -= e9[:, :n3] / rb3
+            np.subtract(meas, r - rb3[:, :n], out=gt[:, n3:])
+        else:
+            h3 = self.gt3[:, :3]
+            h3 -= h3[:, :, ref : ref + 1].copy()
+            np.subtract(meas, r - r[:, ref : ref + 1], out=gt[:, n3:])
+        return self.gt3
 
     def one(self, x: FloatArray, meas: FloatArray, ref: int) -> FloatArray:
         """``[H | nu]`` ``[N,4]`` of every column at the position of the state ``x`` [6].
 
-        The same values as :meth:`__call__` for one position, with fewer and cheaper calls.
+        Flat: each column's row ``[x, y, z, *]`` as 4 consecutive values, so that every
+        operation is on same-shape 1-D arrays.
         """
         xf = x.take(self.idx4)
         d = xf - self.a4
@@ -434,47 +484,6 @@ class _Linear:
             g -= g[ref].copy()
             g[:, 3] = meas - (r - r[ref])
         return g
-
-    def __call__(self, p: FloatArray, meas: FloatArray, ref: int) -> FloatArray:
-        """``[H | nu]`` ``[M,N,4]`` of every column at ``p`` [M,1,3]: position Jacobian, innovation.
-
-        ``meas`` [N] holds finite values (zeros where unused); RSTD columns are ``d_n - d_ref``
-        (the reference column's own row is then zero).
-        """
-        g = np.empty((p.shape[0], self.col_a.shape[0], 4))
-        h = g[..., :3]
-        d = np.subtract(p, self.col_a, out=h)
-        r = np.sqrt((d * d) @ _ONES3)
-        np.divide(d, r[..., None], out=h)
-        if self.kind == "toa":
-            np.subtract(meas, r, out=g[..., 3])
-        elif self.kind == "pair":
-            assert self.col_b is not None
-            db = p - self.col_b
-            rb = np.sqrt((db * db) @ _ONES3)
-            h -= db / rb[..., None]
-            np.subtract(meas, r - rb, out=g[..., 3])
-        else:
-            h -= h[:, ref : ref + 1].copy()
-            np.subtract(meas, r - r[:, ref : ref + 1], out=g[..., 3])
-        return g
-
-
-def _information(
-    g: FloatArray, w: FloatArray, ref_var: float, wsum: float, out: FloatArray
-) -> None:
-    """Write ``[[Y, b], [b^T, nu^T R^-1 nu]]`` ``[M,4,4]`` of one instance at ``M`` positions.
-
-    ``Y = H^T R^-1 H`` (position block), ``b = H^T R^-1 nu``; ``g`` = ``[H | nu]`` [M,N,4],
-    ``w`` [N]: ``1 / var`` of each used measurement, 0 for the others (``wsum`` their sum).
-    ``ref_var`` > 0 (RSTD): ``R = diag(var) + ref_var 11^T``, inverted by Sherman-Morrison; 0:
-    ``R = diag(var)``. ``out``: ``[M,4,4]``, C-contiguous.
-    """
-    gw = g * w[:, None]
-    np.matmul(gw.transpose(0, 2, 1), g, out=out)
-    if ref_var > 0:
-        s = w @ g  # [M,4]: (1^T R_d^-1 [H | nu])
-        out -= s[:, :, None] * (s[:, None, :] / (1.0 / ref_var + wsum))
 
 
 def _info_update(
@@ -717,16 +726,19 @@ class Tracker:
         m = self.m
         if m == 1:
             g = self._lin.one(self.xa[0], meas, ref)
-            gl = g
-        else:
-            g = self._lin(self.xa[:m, None, :3], meas, ref)
-            gl = g[m - 1]
-        nu = gl[:, 3]
+            nu = g[:, 3]
+        else:  # two modes, transposed: [H | nu]^T [2,4,N]
+            g = self._lin.modes(self.xa[:2], meas, ref)
+            nu = g[1, 3]
         nu2 = nu * nu
         n_keep = n_use
         if np.count_nonzero(nu2 > gthr):
-            hl = gl[:, :3]
-            sd = ((hl @ self.Pa[m - 1, :3, :3]) * hl).sum(axis=1) + sdv
+            if m == 1:
+                hl = g[:, :3]
+                sd = ((hl @ self.Pa[0, :3, :3]) * hl).sum(axis=1) + sdv
+            else:
+                ht = g[1, :3]
+                sd = (ht * self.Pa[1, :3, :3].dot(ht)).sum(axis=0) + sdv
             keep = (nu2 <= self.gate * sd) & (w > 0)
             n_keep = int(np.count_nonzero(keep))
             if n_keep < n_use:
@@ -741,8 +753,11 @@ class Tracker:
                 if ref_var > 0:
                     s = w.dot(g)
                     out[0] -= s[:, None] * (s[None, :] / (1.0 / ref_var + wsum))
-            else:
-                _information(g, w, ref_var, wsum, out)
+            else:  # [[Y, b], [b^T, nu^T R^-1 nu]] of each mode; RSTD: R^-1 by Sherman-Morrison
+                np.matmul(g * w, g.transpose(0, 2, 1), out=out)
+                if ref_var > 0:
+                    s = g.dot(w)  # [2,4]: (1^T R_d^-1 [H | nu])
+                    out -= s[:, :, None] * (s[:, None, :] / (1.0 / ref_var + wsum))
         return n_keep
 
     def _project(self) -> None:
