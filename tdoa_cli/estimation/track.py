@@ -488,13 +488,13 @@ class _Linear:
 
 def _info_update(
     x: FloatArray, p: FloatArray, yb: FloatArray, likelihood: int
-) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+) -> tuple[FloatArray, FloatArray, list[float] | None]:
     """Kalman update of ``S`` states at once with position-only information (Woodbury form).
 
     ``yb`` = ``[Y | b]`` ``[S,3,4]``. ``P+ = P - P E (I + Y P_pp)^-1 Y E^T P`` and ``x+ = x +
     P+ E b = x + P E (I + Y P_pp)^-1 b`` (``E`` selects the position): the gain form with ``H =
     [H_p 0]``, one 3 x 3 solve per state. ``likelihood`` = M > 0: for the first ``M`` states
-    ``(b^T P_pp (I + Y P_pp)^-1 b - log det(I + Y P_pp)) / 2`` [M], the measurement
+    ``(b^T P_pp (I + Y P_pp)^-1 b - log det(I + Y P_pp)) / 2`` (M floats), the measurement
     log-likelihood up to ``-nu^T R^-1 nu / 2`` and terms common to all of them.
     """
     ppp = p[:, :3, :3]
@@ -506,10 +506,14 @@ def _info_update(
     z = _solve(a, yb)  # [(I + Y Ppp)^-1 Y | (I + Y Ppp)^-1 b]
     t = p[:, :, :3] @ z  # [P E (I + Y Ppp)^-1 Y | gain b]
     lik = None
-    if likelihood:  # rows :3 of the gain column are P_pp (I + Y P_pp)^-1 b
+    if likelihood:  # rows :3 of the gain column are P_pp (I + Y P_pp)^-1 b; in Python floats
         m = likelihood
-        quad = (yb[:m, :, 3] * t[:m, :3, 3]).sum(axis=1)
-        lik = 0.5 * quad - 0.5 * _logdet(a[:m])
+        lik = [
+            0.5 * (b0 * g0 + b1 * g1 + b2 * g2) - 0.5 * ld
+            for (b0, b1, b2), (g0, g1, g2), ld in zip(
+                yb[:m, :, 3].tolist(), t[:m, :3, 3].tolist(), _logdet(a[:m]).tolist(), strict=True
+            )
+        ]
     # the rows E^T P, not (P E)^T: with these the antisymmetric part of the rounding errors is
     # damped like the covariance itself; with (P E)^T it grew to 1e9 in a few thousand steps
     # on the real UWB flight. Symmetrised where it is output (Tracker.run, the history).
@@ -887,7 +891,8 @@ class Tracker:
                 self.xa, self.Pa, blk[:, :3, :], m if upd and m > 1 else 0
             )
             if lik is not None:  # two modes
-                l0, l1 = (lik - 0.5 * blk[:m, 3, 3]).tolist()
+                n0, n1 = blk[:m, 3, 3].tolist()
+                l0, l1 = lik[0] - 0.5 * n0, lik[1] - 0.5 * n1
                 top = max(l0, l1)
                 mu0, mu1 = self.mu.tolist()
                 e0, e1 = mu0 * math.exp(l0 - top), mu1 * math.exp(l1 - top)
