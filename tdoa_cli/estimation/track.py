@@ -1428,9 +1428,11 @@ def rts_smooth(
     c = _solve_np(pp, fp).transpose(0, 2, 1)  # P_f F^T P_p^-1 (P_p symmetric)
     ct = c.transpose(0, 2, 1)
     dot = np.dot
+    means = bool(np.any(x))  # all zero (the bound's history): the smoothed means stay zero
     for j, i in zip(range(link.size - 1, -1, -1), link[::-1].tolist(), strict=True):
         cj = c[j]
-        xs[i] = xl[j] + dot(cj, xs[i + 1] - xp[j])
+        if means:
+            xs[i] = xl[j] + dot(cj, xs[i + 1] - xp[j])
         pi = pl[j] + dot(dot(cj, ps[i + 1] - pp[j]), ct[j])
         ps[i] = 0.5 * (pi + pi.T)
     return xs, ps
