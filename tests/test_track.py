@@ -75,12 +75,19 @@ NEES_SPACING_WINDOWS = 25
 WARMUP_WINDOWS = 10
 
 
+@pytest.fixture(scope="module")
+def nees_flights() -> list[tuple[Simulation, WindowBatch]]:
+    """The NEES test's four seeded flights, simulated once for its four cases (not modified)."""
+    return [_flight(n_windows=300, seed=seed) for seed in (1, 2, 3, 4)]
+
+
 @pytest.mark.parametrize("model", ["cv", "imm"])
 @pytest.mark.parametrize("estimator", ["track", "smooth"])
-def test_nees_is_consistent_with_chi_square_3_dof(estimator: str, model: str) -> None:
+def test_nees_is_consistent_with_chi_square_3_dof(
+    estimator: str, model: str, nees_flights: list[tuple[Simulation, WindowBatch]]
+) -> None:
     samples = []
-    for seed in (1, 2, 3, 4):
-        sim, batch = _flight(n_windows=300, seed=seed)
+    for sim, batch in nees_flights:
         pos, cov, _ = _track(sim, batch, estimator, model=model)
         assert batch.truth_pos_m is not None
         err = pos - batch.truth_pos_m[:, -1]

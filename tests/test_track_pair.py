@@ -61,12 +61,25 @@ def _measure(
     return y.reshape(B, K, n), var, np.ones((B, K, n), dtype=bool), np.zeros(B, dtype=np.int64)
 
 
-def _run(
-    kind: str, seed: int, config: track.TrackConfig, record: bool = False
-) -> tuple[track.Tracker, np.ndarray, tuple[object, np.ndarray]]:
+Flight = tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
+
+
+def _draw(kind: str, seed: int) -> Flight:
+    """The truth ``[B*K, 3]`` and the measurements (:func:`_measure`) of flight ``seed``."""
     rng = np.random.default_rng(seed)
     pos = _truth(rng)
-    y, var, valid, ref = _measure(kind, pos, rng)
+    return pos, _measure(kind, pos, rng)
+
+
+def _run(
+    kind: str,
+    seed: int,
+    config: track.TrackConfig,
+    record: bool = False,
+    flight: Flight | None = None,
+) -> tuple[track.Tracker, np.ndarray, tuple[object, np.ndarray]]:
+    """Track flight ``seed`` (``flight``: that flight drawn before, by :func:`_draw`)."""
+    pos, (y, var, valid, ref) = _draw(kind, seed) if flight is None else flight
     t_ns = (np.arange(B * K, dtype=np.int64) * PERIOD_NS).reshape(B, K)
     tr = track.Tracker(ANCHORS_M, kind, config, {}, record=record)  # type: ignore[arg-type]
     out = tr.run(
@@ -81,12 +94,20 @@ def _run(
     return tr, pos, out
 
 
+@pytest.fixture(scope="module")
+def pair_flights() -> list[Flight]:
+    """The consistency test's flights, drawn once for both motion models (read only)."""
+    return [_draw("pair", seed) for seed in range(FLIGHTS)]
+
+
 @pytest.mark.parametrize("model", ["cv", "imm"])
-def test_pair_tracker_is_consistent_and_reaches_its_bound(model: str) -> None:
+def test_pair_tracker_is_consistent_and_reaches_its_bound(
+    model: str, pair_flights: list[Flight]
+) -> None:
     cfg = track.TrackConfig(accel_psd_m2ps3=Q, motion_model=model, imm_accel_psd_m2ps3=(Q / 30, Q))
     nees, err2, bound2 = [], [], []
     for seed in range(FLIGHTS):
-        tr, pos, (fx, pcrb) = _run("pair", seed, cfg)
+        tr, pos, (fx, pcrb) = _run("pair", seed, cfg, flight=pair_flights[seed])
         assert tr.counts.inits == 1 and tr.counts.reinit_divergence == 0
         e = fx.position_m[-1] - pos[-1]  # type: ignore[attr-defined]
         nees.append(e @ np.linalg.solve(fx.covariance_m2[-1], e))  # type: ignore[attr-defined]
