@@ -6,8 +6,9 @@ prepares every batch of ``LOG`` once, runs ``track`` and ``smooth`` of each moti
 REV:tdoa_cli/estimation/track.py > /tmp/old_track.py``, loaded as a module of its own), and
 prints per chain whether the counts, statuses and used counts are equal, and for the positions,
 covariances, velocities and posterior-CRB values whether they are bit-identical, the largest
-absolute and the largest element-wise relative difference (velocities also relative to the speed,
-``|dv| / |v|``, since a velocity component can be near zero), and both CPU times.
+absolute and the largest element-wise relative difference (covariances also relative to the
+entry's scale ``sqrt(C_ii C_jj)`` and velocities relative to the speed ``|dv| / |v|``, since an
+off-diagonal entry or a velocity component can be near zero), and both CPU times.
 docs/tracking.md (Speed) records the figures of the general-step change.
 """
 
@@ -97,6 +98,12 @@ def main() -> None:
                     f", bit-identical {np.array_equal(x[ok], y[ok])}, max abs "
                     f"{d.max() if d.size else 0.0:.2e}, max rel {rel.max() if rel.size else 0.0:.2e}"
                 )
+                if name == "covariance":  # against the entry's scale sqrt(C_ii C_jj)
+                    row = np.isfinite(x).all(axis=(1, 2)) & np.isfinite(y).all(axis=(1, 2))
+                    sd = np.sqrt(np.abs(np.diagonal(x[row], axis1=1, axis2=2)))
+                    scale = np.maximum(sd[:, :, None] * sd[:, None, :], 1e-300)
+                    dc = np.abs(x[row] - y[row]) / scale
+                    line += f", max |dC_ij|/sqrt(C_ii C_jj) {dc.max() if dc.size else 0.0:.2e}"
                 if name == "velocity":
                     row = np.isfinite(x).all(axis=1) & np.isfinite(y).all(axis=1)
                     sp = np.linalg.norm(x[row], axis=1)

@@ -369,3 +369,40 @@ def test_the_fast_path_gates_an_outlier_itself(kind: str) -> None:
     np.testing.assert_array_equal(f_fast.n_used, f_slow.n_used)
     assert (f_fast.n_used[hit] < f_fast.n_used.max()).all()
     _assert_same_track(f_fast, p_fast, f_slow, p_slow)
+
+
+@pytest.mark.parametrize("kind", ["toa", "rstd"])
+def test_the_smoothers_recording_on_the_fast_path_equals_the_general_step(kind: str) -> None:
+    """The smoother records through the one-mode fast path: its smoothed fixes, covariances,
+    velocities and smoothing bound equal those recorded through the general step (1e-9), over a
+    2 s hole (two segments) in batches of 64 windows, and the histories have the same steps."""
+    sim, batch = _flight(n_windows=160, seed=4, kind=kind)
+    batch = batch.take(np.r_[0:70, 90 : len(batch)])
+    dep = sim.deployment
+    prep = prepare(batch, dep, CFG)
+    out = []
+    for fast in (True, False):
+        tr = track.Tracker(
+            dep.positions_m, batch.kind, None, tracker_solver_kwargs(dep, CFG), record=True
+        )
+        tr.use_fast = fast
+        for a in range(0, len(batch), 64):
+            sl = slice(a, a + 64)
+            tr.run(
+                prep.meas_m[sl],
+                prep.var_m2[sl],
+                prep.valid[sl],
+                batch.t_ns[sl],
+                batch.ref[sl],
+                None,
+                batch.truth_pos_m[sl],
+            )
+        assert bool(tr._fq13) == fast  # noqa: SLF001 - the fast path ran (or did not)
+        assert tr.history is not None and tr.b_history is not None
+        steps = (tr.history.t_s, tr.history.segment, tr.window_step, tr.window_bound_step)
+        out.append((tr.counts, steps, len(tr.b_history), *track.smoothed_fixes(tr)))
+    (c_fast, s_fast, nb_fast, f_fast, p_fast), (c_slow, s_slow, nb_slow, f_slow, p_slow) = out
+    assert c_fast == c_slow and c_fast.reinit_gap == 1
+    assert s_fast == s_slow and nb_fast == nb_slow
+    np.testing.assert_array_equal(f_fast.status, f_slow.status)
+    _assert_same_track(f_fast, p_fast, f_slow, p_slow)
