@@ -28,11 +28,12 @@ The motion model is one constant-velocity model or an IMM of two (``TrackConfig.
 pair logs are tracked with the difference of two ranges as the measurement. The posterior CRB at
 the truth (when the batch has truth) shares the tracker's state, so each instance costs one
 prediction and one update of both. Two implementations of that step give the same results to
-rounding: the general one (:meth:`Tracker._step`, stacked ``[M+1,6,6]`` arrays; the IMM, the
-smoother's recording pass, restarts and gating) and the one-mode fast path
+rounding: the general one (:meth:`Tracker._step`, stacked ``[M+1,6,6]`` arrays; the IMM,
+starts, restarts and instances with every measurement gated) and the one-mode fast path
 (:meth:`Tracker._fast`, the track and the bound as one block-diagonal 13-state, 2-D products
-only), which takes nearly every instance of a CV track (docs/tracking.md, "The tracker",
-"Speed"). The flights of a study are run one after the other.
+only), which takes nearly every instance of a CV track, the smoother's recording pass included
+(docs/tracking.md, "The tracker", "Speed"). The RTS smoother computes the gains of all steps at
+once. The flights of a study are run one after the other.
 """
 
 from __future__ import annotations
@@ -380,7 +381,7 @@ except (ImportError, AttributeError, TypeError):  # pragma: no cover - other Num
 
 
 class _Linear:
-    """The per-column anchors of one batch and the fast linearisation at ``M`` positions."""
+    """The per-column anchors of one batch and the linearisation at one or two positions."""
 
     def __init__(
         self,
@@ -719,7 +720,8 @@ class Tracker:
     ) -> int:
         """Write the tracker's information after gating into ``out`` [M,4,4]; the kept count.
 
-        ``out`` is ``[[Y, b], [b^T, nu^T R^-1 nu]]`` of each mode (:func:`_information`), left
+        ``out`` is ``[[Y, b], [b^T, nu^T R^-1 nu]]`` of each mode (``Y = H^T R^-1 H``, ``b = H^T
+        R^-1 nu``; RSTD: ``R = diag(var) + ref_var 11^T``, inverted by Sherman-Morrison), left
         untouched when nothing is kept.
 
         Gated on the most manoeuvring mode's innovation variance (the last; one mode: itself):
