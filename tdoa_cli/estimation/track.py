@@ -134,15 +134,25 @@ class TrackConfig:
         return np.array([self.accel_psd_m2ps3])
 
 
+_D3 = np.arange(3)
+
+
 def _unit_q(dt_s: float) -> FloatArray:
-    eye = np.eye(3)
-    return np.block([[dt_s**3 / 3 * eye, dt_s**2 / 2 * eye], [dt_s**2 / 2 * eye, dt_s * eye]])
+    """Return ``Q / q`` over ``dt_s``: ``[[dt^3/3 I, dt^2/2 I], [dt^2/2 I, dt I]]``.
+
+    Set entry by entry (``np.block`` costs ~40 us a call; the same values).
+    """
+    u = np.zeros((6, 6))
+    u[_D3, _D3] = dt_s**3 / 3
+    u[_D3, _D3 + 3] = u[_D3 + 3, _D3] = dt_s**2 / 2
+    u[_D3 + 3, _D3 + 3] = dt_s
+    return u
 
 
 def transition(dt_s: float, q: float) -> tuple[FloatArray, FloatArray]:
     """``F`` and ``Q`` of the constant-velocity model over ``dt_s``."""
-    eye = np.eye(3)
-    f = np.block([[eye, dt_s * eye], [np.zeros((3, 3)), eye]])
+    f = np.eye(6)
+    f[_D3, _D3 + 3] = dt_s
     return f, q * _unit_q(dt_s)
 
 
