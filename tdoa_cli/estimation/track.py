@@ -28,11 +28,12 @@ The motion model is one constant-velocity model or an IMM of two (``TrackConfig.
 pair logs are tracked with the difference of two ranges as the measurement. The posterior CRB at
 the truth (when the batch has truth) shares the tracker's state, so each instance costs one
 prediction and one update of both. Two implementations of that step give the same results to
-rounding: the general one (:meth:`Tracker._step`, stacked ``[M+1,6,6]`` arrays; the IMM, the
-smoother's recording pass, restarts and gating) and the one-mode fast path
+rounding: the general one (:meth:`Tracker._step`, stacked ``[M+1,6,6]`` arrays; the IMM,
+starts, restarts and instances with every measurement gated) and the one-mode fast path
 (:meth:`Tracker._fast`, the track and the bound as one block-diagonal 13-state, 2-D products
-only), which takes nearly every instance of a CV track (docs/tracking.md, "The tracker",
-"Speed"). The flights of a study are run one after the other.
+only), which takes nearly every instance of a CV track, the smoother's recording pass included
+(docs/tracking.md, "The tracker", "Speed"). The RTS smoother computes the gains of all steps at
+once. The flights of a study are run one after the other.
 """
 
 from __future__ import annotations
@@ -133,16 +134,47 @@ class TrackConfig:
         return np.array([self.accel_psd_m2ps3])
 
 
+_D3 = np.arange(3)
+
+
 def _unit_q(dt_s: float) -> FloatArray:
-    eye = np.eye(3)
-    return np.block([[dt_s**3 / 3 * eye, dt_s**2 / 2 * eye], [dt_s**2 / 2 * eye, dt_s * eye]])
+    """Return ``Q / q`` over ``dt_s``: ``[[dt^3/3 I, dt^2/2 I], [dt^2/2 I, dt I]]``.
+
+    Set entry by entry (``np.block`` costs ~40 us a call; the same values).
+    """
+    u = np.zeros((6, 6))
+    u[_D3, _D3] = dt_s**3 / 3
+    u[_D3, _D3 + 3] = u[_D3 + 3, _D3] = dt_s**2 / 2
+    u[_D3 + 3, _D3 + 3] = dt_s
+    return u
 
 
 def transition(dt_s: float, q: float) -> tuple[FloatArray, FloatArray]:
     """``F`` and ``Q`` of the constant-velocity model over ``dt_s``."""
-    eye = np.eye(3)
-    f = np.block([[eye, dt_s * eye], [np.zeros((3, 3)), eye]])
+    f = np.eye(6)
+    f[_D3, _D3 + 3] = dt_s
     return f, q * _unit_q(dt_s)
+
+
+def _transitions(dt_s: FloatArray, q: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """``F`` and ``Q`` of :func:`transition` for every step ``dt_s`` [L] with PSD ``q`` [L].
+
+    The same entries as :func:`transition` (``dt``, ``q dt^3 / 3``, ``q dt^2 / 2``, ``q dt``),
+    ``[L,6,6]`` each, without a Python call per step.
+    """
+    n = dt_s.shape[0]
+    f = np.zeros((n, 6, 6))
+    qm = np.zeros((n, 6, 6))
+    d = np.arange(3)
+    f[:, np.arange(6), np.arange(6)] = 1.0
+    f[:, d, d + 3] = dt_s[:, None]
+    q3 = (q * (dt_s**3 / 3))[:, None]
+    q2 = (q * (dt_s**2 / 2))[:, None]
+    qm[:, d, d] = q3
+    qm[:, d, d + 3] = q2
+    qm[:, d + 3, d] = q2
+    qm[:, d + 3, d + 3] = (q * dt_s)[:, None]
+    return f, qm
 
 
 def measurement_model(
@@ -234,7 +266,6 @@ class History:
 
 
 _EYE3 = np.eye(3)
-_ONES3 = np.ones(3)
 _XYZ = np.array([1.0, 1.0, 1.0, 0.0])
 _EYES: dict[int, FloatArray] = {}  # I_3 stacked S times (a same-shape add is cheaper)
 #: The one-mode tracker's joint state (:meth:`Tracker._fast`): the track's and the bound's state
@@ -243,6 +274,9 @@ _EYES: dict[int, FloatArray] = {}  # I_3 stacked S times (a same-shape add is ch
 #: ``b`` in its column 3 and the anchor differences are one affine product.
 _I13 = (np.array([0, 1, 2, 7, 8, 9]), np.array([4, 5, 6, 10, 11, 12]))
 _IX13 = (np.ix_(_I13[0], _I13[0]), np.ix_(_I13[1], _I13[1]))
+#: flat indices into the joint ``P`` [13,13] of the upper triangle (:data:`_TRI`) of the track's
+#: and of the bound's covariance: what the smoother records (:class:`History`), in one ``take``
+_TRI13 = tuple(ix[_TRI[0]] * 13 + ix[_TRI[1]] for ix in _I13)
 
 
 def _affine_selection(anchors_m: FloatArray, rolled: bool = False) -> FloatArray:
@@ -339,17 +373,25 @@ try:  # the LAPACK gufunc behind np.linalg.solve without its Python wrapper (~20
     from numpy.linalg import _umath_linalg
 
     _GUFUNC_SOLVE = _umath_linalg.solve
+    _GUFUNC_SLOGDET = _umath_linalg.slogdet
 
     def _solve(a: FloatArray, b: FloatArray) -> FloatArray:
         return np.asarray(_GUFUNC_SOLVE(a, b, signature="dd->d"), dtype=np.float64)
 
+    def _logdet(a: FloatArray) -> FloatArray:
+        return np.asarray(_GUFUNC_SLOGDET(a, signature="d->dd")[1], dtype=np.float64)
+
     _solve(np.eye(3)[None], np.ones((1, 3, 4)))
+    _logdet(np.eye(3)[None])
 except (ImportError, AttributeError, TypeError):  # pragma: no cover - other NumPy builds
     _solve = _solve_np
 
+    def _logdet(a: FloatArray) -> FloatArray:
+        return np.asarray(np.linalg.slogdet(a)[1], dtype=np.float64)
+
 
 class _Linear:
-    """The per-column anchors of one batch and the fast linearisation at ``M`` positions."""
+    """The per-column anchors of one batch and the linearisation at one or two positions."""
 
     def __init__(
         self,
@@ -380,11 +422,62 @@ class _Linear:
         # joint 13-state, whose dummy entry 3 holds 1: row c * N + n gives p_c - a_nc
         self.sel_a = _affine_selection(self.col_a, rolled=True)
         self.sel_b = None if self.col_b is None else _affine_selection(self.col_b)
+        # the IMM's two modes (:meth:`modes`): the same rolled differences, from the modes'
+        # states [2,6] by one product with ``S6`` [6,9N] (rows 3..5, the velocity, zero) plus
+        # ``-a`` (the dummy's column of ``sel_a``), into buffers kept here
+        self.s6 = np.zeros((6, 9 * n))
+        self.s6[:3] = self.sel_a[:, :3].T
+        self.neg_a9 = self.sel_a[:, 3].copy()
+        self.neg_b9: FloatArray | None = None
+        if self.col_b is not None:
+            self.neg_b9 = _affine_selection(self.col_b, rolled=True)[:, 3].copy()
+        self.d9 = np.empty((2, 9 * n))
+        self.e9 = np.empty((2, 9 * n))
+        self.r3 = np.empty((2, 3 * n))
+        self.rb3 = np.empty((2, 3 * n))
+        self.gt = np.empty((2, 4 * n))
+        self.gt3 = self.gt.reshape(2, 4, n)
+
+    def modes(self, x2: FloatArray, meas: FloatArray, ref: int) -> FloatArray:
+        """``[H | nu]^T`` ``[2,4,N]`` of every column at the positions of two states ``x2`` [2,6].
+
+        Rows 0..2: the position Jacobian's columns (``H^T``), row 3 the innovation; ``meas`` [N]
+        holds finite values (zeros where unused); RSTD columns are ``d_n - d_ref`` (the
+        reference column is then zero). The ranges are two ``hypot`` of the rolled differences
+        (as in :meth:`Tracker._fast`), so the three copies of each range divide ``H^T`` without
+        broadcasting. The result is a buffer of this object, valid until the next call.
+        """
+        n, n3 = self.n, 3 * self.n
+        d9, r3, gt = self.d9, self.r3, self.gt
+        np.dot(x2, self.s6, out=d9)
+        np.add(d9, self.neg_a9, out=d9)
+        np.hypot(d9[:, :n3], d9[:, n3 : 2 * n3], out=r3)
+        np.hypot(r3, d9[:, 2 * n3 :], out=r3)
+        h = gt[:, :n3]
+        np.divide(d9[:, :n3], r3, out=h)
+        r = r3[:, :n]
+        if self.kind == "toa":
+            np.subtract(meas, r, out=gt[:, n3:])
+        elif self.kind == "pair":
+            assert self.neg_b9 is not None
+            e9, rb3 = self.e9, self.rb3
+            np.dot(x2, self.s6, out=e9)
+            np.add(e9, self.neg_b9, out=e9)
+            np.hypot(e9[:, :n3], e9[:, n3 : 2 * n3], out=rb3)
+            np.hypot(rb3, e9[:, 2 * n3 :], out=rb3)
+            h -= e9[:, :n3] / rb3
+            np.subtract(meas, r - rb3[:, :n], out=gt[:, n3:])
+        else:
+            h3 = self.gt3[:, :3]
+            h3 -= h3[:, :, ref : ref + 1].copy()
+            np.subtract(meas, r - r[:, ref : ref + 1], out=gt[:, n3:])
+        return self.gt3
 
     def one(self, x: FloatArray, meas: FloatArray, ref: int) -> FloatArray:
         """``[H | nu]`` ``[N,4]`` of every column at the position of the state ``x`` [6].
 
-        The same values as :meth:`__call__` for one position, with fewer and cheaper calls.
+        Flat: each column's row ``[x, y, z, *]`` as 4 consecutive values, so that every
+        operation is on same-shape 1-D arrays.
         """
         xf = x.take(self.idx4)
         d = xf - self.a4
@@ -403,57 +496,16 @@ class _Linear:
             g[:, 3] = meas - (r - r[ref])
         return g
 
-    def __call__(self, p: FloatArray, meas: FloatArray, ref: int) -> FloatArray:
-        """``[H | nu]`` ``[M,N,4]`` of every column at ``p`` [M,1,3]: position Jacobian, innovation.
-
-        ``meas`` [N] holds finite values (zeros where unused); RSTD columns are ``d_n - d_ref``
-        (the reference column's own row is then zero).
-        """
-        g = np.empty((p.shape[0], self.col_a.shape[0], 4))
-        h = g[..., :3]
-        d = np.subtract(p, self.col_a, out=h)
-        r = np.sqrt((d * d) @ _ONES3)
-        np.divide(d, r[..., None], out=h)
-        if self.kind == "toa":
-            np.subtract(meas, r, out=g[..., 3])
-        elif self.kind == "pair":
-            assert self.col_b is not None
-            db = p - self.col_b
-            rb = np.sqrt((db * db) @ _ONES3)
-            h -= db / rb[..., None]
-            np.subtract(meas, r - rb, out=g[..., 3])
-        else:
-            h -= h[:, ref : ref + 1].copy()
-            np.subtract(meas, r - r[:, ref : ref + 1], out=g[..., 3])
-        return g
-
-
-def _information(
-    g: FloatArray, w: FloatArray, ref_var: float, wsum: float, out: FloatArray
-) -> None:
-    """Write ``[[Y, b], [b^T, nu^T R^-1 nu]]`` ``[M,4,4]`` of one instance at ``M`` positions.
-
-    ``Y = H^T R^-1 H`` (position block), ``b = H^T R^-1 nu``; ``g`` = ``[H | nu]`` [M,N,4],
-    ``w`` [N]: ``1 / var`` of each used measurement, 0 for the others (``wsum`` their sum).
-    ``ref_var`` > 0 (RSTD): ``R = diag(var) + ref_var 11^T``, inverted by Sherman-Morrison; 0:
-    ``R = diag(var)``. ``out``: ``[M,4,4]``, C-contiguous.
-    """
-    gw = g * w[:, None]
-    np.matmul(gw.transpose(0, 2, 1), g, out=out)
-    if ref_var > 0:
-        s = w @ g  # [M,4]: (1^T R_d^-1 [H | nu])
-        out -= s[:, :, None] * (s[:, None, :] / (1.0 / ref_var + wsum))
-
 
 def _info_update(
     x: FloatArray, p: FloatArray, yb: FloatArray, likelihood: int
-) -> tuple[FloatArray, FloatArray, FloatArray | None]:
+) -> tuple[FloatArray, FloatArray, list[float] | None]:
     """Kalman update of ``S`` states at once with position-only information (Woodbury form).
 
     ``yb`` = ``[Y | b]`` ``[S,3,4]``. ``P+ = P - P E (I + Y P_pp)^-1 Y E^T P`` and ``x+ = x +
     P+ E b = x + P E (I + Y P_pp)^-1 b`` (``E`` selects the position): the gain form with ``H =
     [H_p 0]``, one 3 x 3 solve per state. ``likelihood`` = M > 0: for the first ``M`` states
-    ``(b^T P_pp (I + Y P_pp)^-1 b - log det(I + Y P_pp)) / 2`` [M], the measurement
+    ``(b^T P_pp (I + Y P_pp)^-1 b - log det(I + Y P_pp)) / 2`` (M floats), the measurement
     log-likelihood up to ``-nu^T R^-1 nu / 2`` and terms common to all of them.
     """
     ppp = p[:, :3, :3]
@@ -463,12 +515,16 @@ def _info_update(
         eye = _EYES[a.shape[0]] = np.tile(_EYE3, (a.shape[0], 1, 1))
     a += eye
     z = _solve(a, yb)  # [(I + Y Ppp)^-1 Y | (I + Y Ppp)^-1 b]
-    lik = None
-    if likelihood:
-        m = likelihood
-        quad = (yb[:m, :, 3] * (ppp[:m] @ z[:m, :, 3:])[..., 0]).sum(axis=1)
-        lik = 0.5 * quad - 0.5 * np.linalg.slogdet(a[:m])[1]
     t = p[:, :, :3] @ z  # [P E (I + Y Ppp)^-1 Y | gain b]
+    lik = None
+    if likelihood:  # rows :3 of the gain column are P_pp (I + Y P_pp)^-1 b; in Python floats
+        m = likelihood
+        lik = [
+            0.5 * (b0 * g0 + b1 * g1 + b2 * g2) - 0.5 * ld
+            for (b0, b1, b2), (g0, g1, g2), ld in zip(
+                yb[:m, :, 3].tolist(), t[:m, :3, 3].tolist(), _logdet(a[:m]).tolist(), strict=True
+            )
+        ]
     # the rows E^T P, not (P E)^T: with these the antisymmetric part of the rounding errors is
     # damped like the covariance itself; with (P E)^T it grew to 1e9 in a few thousand steps
     # on the real UWB flight. Symmetrised where it is output (Tracker.run, the history).
@@ -498,6 +554,8 @@ class Tracker:
         self.gate = self.cfg.gate_chi2
         self.psds = self.cfg.psds
         self.m = int(self.psds.size)
+        if self.m > 2:  # the IMM's mixing and mode update are written for two modes
+            raise ConfigError(f"the IMM has two modes, got {self.m} PSDs")
         self._psd_all = np.append(self.psds, self.cfg.accel_psd_m2ps3)
         tau = np.asarray(self.cfg.imm_sojourn_s, dtype=np.float64)[: self.m]
         self.mu0 = tau / tau.sum() if self.m > 1 else np.ones(1)
@@ -532,6 +590,7 @@ class Tracker:
         #: use the one-mode fast path (:meth:`_fast`) where it applies (False: tests compare)
         self.use_fast = True
         self._max_var = self.cfg.max_position_sigma_m**2
+        self._q_one = float(self.mu0 @ self.psds)  # the recorded PSD of the one mode (CV)
         #: the joint 13-state ``(x, P)`` of the one-mode fast path while it is current (then
         #: ``xa``, ``Pa`` are stale; :meth:`_sync` writes them back)
         self._j13: tuple[FloatArray, FloatArray] | None = None
@@ -617,28 +676,44 @@ class Tracker:
             return
         kt, ft, qs, pi = self._fq_of(dt)
         xa, pa = self.xa, self.Pa
-        if self.m > 1 and self.active:  # IMM mixing (Blom & Bar-Shalom 1988)
-            m = self.m
-            x, p = xa[:m], pa[:m]
-            c = self.mu @ pi
-            w = pi * self.mu[:, None] / np.maximum(c, 1e-300)[None, :]  # w[i, j] = P(i | j)
-            x0 = w.T @ x
-            d = x[None, :, :] - x0[:, None, :]  # [j, i, 6]
-            p0 = np.einsum("ij,iab->jab", w, p) + np.einsum("ij,jia,jib->jab", w, d, d)
-            xa = np.concatenate([x0, xa[m:]])
-            pa = np.concatenate([p0, pa[m:]])
-            self.mu = c
         s = pa.shape[0]
+        if self.m > 1 and self.active:  # IMM mixing (Blom & Bar-Shalom 1988), two modes
+            # w[i, j] = P(mode i before | mode j now) = pi_ij mu_i / c_j, c = mu pi (the
+            # predicted mode probabilities). Mode j starts from x0_j = w_0j x_0 + w_1j x_1 and
+            # P0_j = sum_i w_ij (P_i + (x_i - x0_j)(x_i - x0_j)^T) = w_0j P_0 + w_1j P_1 +
+            # w_0j w_1j D with D = (x_0 - x_1)(x_0 - x_1)^T (x_0 - x0_j = w_1j (x_0 - x_1),
+            # x_1 - x0_j = -w_0j (x_0 - x_1), w_0j + w_1j = 1): one [3,4] x [4,36] product
+            # of the slots and D (the bound's slot kept), then the prediction
+            (p00, p01), (p10, p11) = pi.tolist()
+            mu0, mu1 = self.mu.tolist()
+            c0 = mu0 * p00 + mu1 * p10
+            c1 = mu0 * p01 + mu1 * p11
+            d0, d1 = max(c0, 1e-300), max(c1, 1e-300)
+            w00, w10, w01, w11 = p00 * mu0 / d0, p10 * mu1 / d0, p01 * mu0 / d1, p11 * mu1 / d1
+            dx = xa[0] - xa[1]
+            stack = np.concatenate((pa.reshape(s, 36), np.multiply.outer(dx, dx).reshape(1, 36)))
+            mix_x = np.array([[w00, w10, 0.0], [w01, w11, 0.0], [0.0, 0.0, 1.0]])
+            mix_p = np.array(
+                [[w00, w10, 0.0, w00 * w10], [w01, w11, 0.0, w01 * w11], [0.0, 0.0, 1.0, 0.0]]
+            )
+            self.xa = mix_x.dot(xa).dot(ft)
+            self.Pa = mix_p.dot(stack).dot(kt).reshape(s, 6, 6) + qs
+            self.mu = np.array([c0, c1])
+            return
         self.xa = xa.dot(ft)
         self.Pa = pa.reshape(s, 36).dot(kt).reshape(s, 6, 6) + qs
 
     def _merged(self) -> tuple[FloatArray, FloatArray]:
         if self.m == 1:
             return self.xa[0], self.Pa[0]
-        x, p = self.xa[: self.m], self.Pa[: self.m]
-        xm = self.mu @ x
-        d = x - xm
-        return xm, np.einsum("m,mab->ab", self.mu, p) + np.einsum("m,ma,mb->ab", self.mu, d, d)
+        # two modes: the spread sum_i mu_i (x_i - xm)(x_i - xm)^T is mu_0 mu_1 D (see _predict)
+        mu0, mu1 = self.mu.tolist()
+        xa = self.xa
+        dx = xa[0] - xa[1]
+        stack = np.concatenate(
+            (self.Pa[:2].reshape(2, 36), np.multiply.outer(dx, dx).reshape(1, 36))
+        )
+        return self.mu.dot(xa[:2]), np.array([mu0, mu1, mu0 * mu1]).dot(stack).reshape(6, 6)
 
     def _gate(
         self,
@@ -655,7 +730,8 @@ class Tracker:
     ) -> int:
         """Write the tracker's information after gating into ``out`` [M,4,4]; the kept count.
 
-        ``out`` is ``[[Y, b], [b^T, nu^T R^-1 nu]]`` of each mode (:func:`_information`), left
+        ``out`` is ``[[Y, b], [b^T, nu^T R^-1 nu]]`` of each mode (``Y = H^T R^-1 H``, ``b = H^T
+        R^-1 nu``; RSTD: ``R = diag(var) + ref_var 11^T``, inverted by Sherman-Morrison), left
         untouched when nothing is kept.
 
         Gated on the most manoeuvring mode's innovation variance (the last; one mode: itself):
@@ -666,16 +742,19 @@ class Tracker:
         m = self.m
         if m == 1:
             g = self._lin.one(self.xa[0], meas, ref)
-            gl = g
-        else:
-            g = self._lin(self.xa[:m, None, :3], meas, ref)
-            gl = g[m - 1]
-        nu = gl[:, 3]
+            nu = g[:, 3]
+        else:  # two modes, transposed: [H | nu]^T [2,4,N]
+            g = self._lin.modes(self.xa[:2], meas, ref)
+            nu = g[1, 3]
         nu2 = nu * nu
         n_keep = n_use
         if np.count_nonzero(nu2 > gthr):
-            hl = gl[:, :3]
-            sd = ((hl @ self.Pa[m - 1, :3, :3]) * hl).sum(axis=1) + sdv
+            if m == 1:
+                hl = g[:, :3]
+                sd = ((hl @ self.Pa[0, :3, :3]) * hl).sum(axis=1) + sdv
+            else:
+                ht = g[1, :3]
+                sd = (ht * self.Pa[1, :3, :3].dot(ht)).sum(axis=0) + sdv
             keep = (nu2 <= self.gate * sd) & (w > 0)
             n_keep = int(np.count_nonzero(keep))
             if n_keep < n_use:
@@ -690,8 +769,11 @@ class Tracker:
                 if ref_var > 0:
                     s = w.dot(g)
                     out[0] -= s[:, None] * (s[None, :] / (1.0 / ref_var + wsum))
-            else:
-                _information(g, w, ref_var, wsum, out)
+            else:  # [[Y, b], [b^T, nu^T R^-1 nu]] of each mode; RSTD: R^-1 by Sherman-Morrison
+                np.matmul(g * w, g.transpose(0, 2, 1), out=out)
+                if ref_var > 0:
+                    s = g.dot(w)  # [2,4]: (1^T R_d^-1 [H | nu])
+                    out -= s[:, :, None] * (s[:, None, :] / (1.0 / ref_var + wsum))
         return n_keep
 
     def _project(self) -> None:
@@ -820,10 +902,14 @@ class Tracker:
             self.xa, self.Pa, lik = _info_update(
                 self.xa, self.Pa, blk[:, :3, :], m if upd and m > 1 else 0
             )
-            if lik is not None:
-                lw = lik - 0.5 * blk[:m, 3, 3]
-                mu = self.mu * np.exp(lw - lw.max())
-                self.mu = mu / mu.sum()
+            if lik is not None:  # two modes
+                n0, n1 = blk[:m, 3, 3].tolist()
+                l0, l1 = lik[0] - 0.5 * n0, lik[1] - 0.5 * n1
+                top = max(l0, l1)
+                mu0, mu1 = self.mu.tolist()
+                e0, e1 = mu0 * math.exp(l0 - top), mu1 * math.exp(l1 - top)
+                tot = e0 + e1
+                self.mu = np.array([e0 / tot, e1 / tot])
             if has_bound:
                 self.b_t = t_s
                 if self.b_history is not None:
@@ -994,12 +1080,21 @@ class Tracker:
         self.t_s = t_s
         if has_bound:
             self.b_t = t_s
+            if self.b_history is not None:
+                self.b_history.append((t_s, p.take(_TRI13[1])))
         fb.cur = dst
         self._j13 = (x, p)
         if not p.item(0) + p.item(14) + p.item(28) <= self._max_var:
             self._sync()
             self.counts.reinit_divergence += 1
             self._deactivate()
+        elif self.history is not None:  # what _record keeps of the one mode
+            h = self.history
+            h.t_s.append(t_s)
+            h.segment.append(self.segment)
+            h.x.append(x.take(_I13[0]))
+            h.p_tri.append(p.take(_TRI13[0]))
+            h.q.append(self._q_one)
         return used
 
     def _fast_gate(
@@ -1142,7 +1237,7 @@ class Tracker:
         n_used = np.zeros(b, dtype=np.int64)
         w4_all = np.repeat(w_all[..., None], 4, axis=3) if self.m == 1 else None
         step = self._step
-        fast = self.use_fast and self.m == 1 and self.history is None and self.b_history is None
+        fast = self.use_fast and self.m == 1
         if fast:
             b7_all = np.zeros((b, k, 7, 7))
             b7_all[:, :, 4:7, 4:7] = blk_all[:, :, 1, :3, :3]
@@ -1321,20 +1416,37 @@ def rts_smooth(
     The means ``x`` are [S,6], the covariances ``p`` [S,6,6] at times ``t_s`` [S]; steps of
     different ``segment`` are not linked. ``q``: the white-acceleration PSD, one for all steps or
     one per step ``[S]`` (that of the step to the next).
+
+    What does not depend on the smoothed states (each step's ``F``, ``Q``, predicted mean and
+    covariance, and the gain ``C = P_f F^T P_p^-1``) is computed for all steps at once; the
+    backward pass is then two products per step.
     """
     xs = x.copy()
     ps = p.copy()
-    qa = np.broadcast_to(np.asarray(q, dtype=np.float64), (len(t_s),))
-    for i in range(len(t_s) - 2, -1, -1):
-        if segment[i] != segment[i + 1]:
-            continue
-        f, qm = transition(float(t_s[i + 1] - t_s[i]), float(qa[i]))
-        xp = f @ x[i]
-        pp = f @ p[i] @ f.T + qm
-        c = np.linalg.solve(pp, f @ p[i]).T  # P_f F^T P_p^-1 (P_p symmetric)
-        xs[i] = x[i] + c @ (xs[i + 1] - xp)
-        ps[i] = p[i] + c @ (ps[i + 1] - pp) @ c.T
-        ps[i] = 0.5 * (ps[i] + ps[i].T)
+    n = len(t_s)
+    if n < 2:
+        return xs, ps
+    qa = np.broadcast_to(np.asarray(q, dtype=np.float64), (n,))
+    seg = np.asarray(segment)
+    link = np.flatnonzero(seg[:-1] == seg[1:])  # steps i linked to i + 1
+    if link.size == 0:
+        return xs, ps
+    t = np.asarray(t_s, dtype=np.float64)
+    f, qm = _transitions(t[link + 1] - t[link], qa[link])
+    xl, pl = x[link], p[link]
+    fp = f @ pl
+    xp = (f @ xl[:, :, None])[..., 0]
+    pp = fp @ f.transpose(0, 2, 1) + qm
+    c = _solve_np(pp, fp).transpose(0, 2, 1)  # P_f F^T P_p^-1 (P_p symmetric)
+    ct = c.transpose(0, 2, 1)
+    dot = np.dot
+    means = bool(np.any(x))  # all zero (the bound's history): the smoothed means stay zero
+    for j, i in zip(range(link.size - 1, -1, -1), link[::-1].tolist(), strict=True):
+        cj = c[j]
+        if means:
+            xs[i] = xl[j] + dot(cj, xs[i + 1] - xp[j])
+        pi = pl[j] + dot(dot(cj, ps[i + 1] - pp[j]), ct[j])
+        ps[i] = 0.5 * (pi + pi.T)
     return xs, ps
 
 
