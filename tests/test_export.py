@@ -352,7 +352,7 @@ def gated(tmp_path_factory: pytest.TempPathFactory) -> str:
     r = _invoke(["simulate", "--windows", str(N_WINDOWS), "--gnbs", "6", "--seed", "4", "-o", log])
     assert r.exit_code == 0, r.stderr
     r = _invoke(["denoise", log, "--gate-m", "30"])
-    assert r.exit_code in (0, 3), r.stderr
+    assert r.exit_code == 0, r.stderr
     return log
 
 

@@ -159,7 +159,7 @@ def _write_logs(tmp: Path) -> list[Path]:
             ["denoise", str(raw), "--estimator", "window", "-o", str(tmp / f"{kind}-w.mcap")],
         ):
             r = CliRunner().invoke(main, args)
-            assert r.exit_code in (0, 3), r.output
+            assert r.exit_code == 0, r.output
         out += [raw, ann, tmp / f"{kind}-w.mcap"]
     return out
 

@@ -211,7 +211,7 @@ def test_smooth_from_stdin_is_a_one_line_error(tmp_path: Path) -> None:
     r = CliRunner().invoke(
         main, ["denoise", str(log), "--estimator", "smooth", "-o", str(tmp_path / "o.mcap")]
     )
-    assert r.exit_code in (0, 3), r.stderr
+    assert r.exit_code == 0, r.stderr
     assert "smooth 20/20 solved" in r.stderr or "smooth" in r.stderr
 
 
@@ -246,7 +246,7 @@ def test_real_flight_tracks_nearly_every_window(tmp_path: Path) -> None:
     )
     assert r.exit_code == 0, r.stderr
     r = run(main, ["denoise", str(log), "--estimator", "track", "-o", str(out)])
-    assert r.exit_code in (0, 3), r.stderr
+    assert r.exit_code == 0, r.stderr
     r = run(main, ["report", str(out), "--format", "json"])
     rows = {x["chain_id"]: x for x in json.loads(r.stdout)["rows"]}
     assert rows["track"]["solved"] / rows["track"]["windows"] >= 0.99

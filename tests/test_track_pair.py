@@ -169,7 +169,7 @@ def test_pair_flight_is_not_refused_and_tracks(tmp_path: Path) -> None:
     for est in ("track", "smooth"):
         out = str(tmp_path / f"{est}.mcap")
         r = run.invoke(main, ["denoise", log, "--estimator", est, "-o", out])
-        assert r.exit_code in (0, 3), r.stderr
+        assert r.exit_code == 0, r.stderr
         r = run.invoke(main, ["report", out, "--format", "json"])
         rows = {row["chain_id"]: row for row in json.loads(r.stdout)["rows"]}
         assert rows[est]["solved"] == rows[est]["windows"] == 8
