@@ -286,6 +286,51 @@ def test_flight_speed_altitude_and_continuity() -> None:
     assert s["turning_fraction"] == pytest.approx(turning.mean(), abs=0.01)
 
 
+@pytest.fixture
+def without_wideband_gains(monkeypatch: pytest.MonkeyPatch) -> None:
+    """:func:`skip_wideband_gains` for the test."""
+    skip_wideband_gains(monkeypatch)
+
+
+def skip_wideband_gains(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The simulator with every channel still drawn but no wideband gain or multipath delay
+    computed (gain 1, delay 0), as for the occasions that no kept window uses
+    (``Simulation.batches(every=...)``): about two thirds of a simulation's cost.
+
+    For the tests of the flight and of the LOS draws over long runs: the positions, velocities,
+    LOS states and probabilities come before the gain, from streams of their own, and
+    ``rng_fade`` advances as without it, so they are those of the unpatched run to the bit
+    (:func:`test_skipping_the_wideband_gains_keeps_the_flight_and_the_los_draws`); only the
+    gain's dependants (SNR, sigma, errors) are placeholders, which these tests do not read."""
+    real = channel.draw_rician_gain_and_delay
+
+    def draw(rng: np.random.Generator, shape: tuple[int, ...], **kw: Any) -> Any:
+        kw["rows"] = np.zeros(shape[:1], dtype=bool)
+        return real(rng, shape, **kw)
+
+    monkeypatch.setattr(channel, "draw_rician_gain_and_delay", draw)
+
+
+def test_skipping_the_wideband_gains_keeps_the_flight_and_the_los_draws(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The premise of :func:`skip_wideband_gains`, on a correlated, shadowed, multipath run
+    of three blocks: the flight and LOS arrays are the same bits, the gain's dependants not."""
+    cfg = SimConfig(
+        n_windows=1000, los_corr_distance_m=10.0, path_loss="tr36777", multipath_bias_scale=1.0,
+        multipath_corr_distance_m=5.0, seed=11,
+    )
+    full = list(Simulation(cfg).occasions())
+    skip_wideband_gains(monkeypatch)
+    lean = list(Simulation(cfg).occasions())
+    assert len(full) == len(lean) == 3
+    for a, b in zip(full, lean, strict=True):
+        for name in ("t_ns", "pos_m", "vel_mps", "los", "p_los", "dist_m"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+        assert not np.array_equal(a.snr_db, b.snr_db)
+        assert not np.array_equal(a.mp_bias_m, b.mp_bias_m)
+
+
 def summary_watching(sim: Simulation, visit: Callable[[Any], None]) -> dict[str, Any]:
     """``sim.summary()``, with ``visit`` called on each block of occasions of the summary's own
     pass: one pass over a long flight instead of two (a second pass draws the same blocks again;
@@ -311,6 +356,7 @@ def summary_watching(sim: Simulation, visit: Callable[[Any], None]) -> dict[str,
 
 @pytest.mark.slow
 @pytest.mark.parametrize(("speed", "radius"), [(90.0, 120.0), (50.0, 120.0), (150.0, 300.0)])
+@pytest.mark.usefixtures("without_wideband_gains")  # the flight only: no gains computed
 def test_uav_stays_inside_disc(speed: float, radius: float) -> None:
     sim = Simulation(SimConfig(n_windows=30_000, speed_kmh=speed, radius_m=radius, seed=7))
     r_max = 0.0
@@ -335,6 +381,7 @@ def test_hover() -> None:
 # ---------------------------------------------------------------- links and measurements
 
 
+@pytest.mark.usefixtures("without_wideband_gains")  # the LOS draws only: no gains computed
 def test_los_fraction_matches_probability() -> None:
     cfg = SimConfig(n_windows=20_000, los_corr_distance_m=0.0, altitude_m=30.0)
     sim = Simulation(cfg)
@@ -357,6 +404,7 @@ def test_los_fraction_matches_probability() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("without_wideband_gains")  # the LOS draws only: no gains computed
 def test_los_fraction_with_spatial_correlation_and_low_altitude() -> None:
     # correlated LOS states keep the marginal probability (TR 38.901 UMi-SC at 20 m)
     cfg = SimConfig(n_windows=20_000, altitude_m=20.0, n_gnbs=32, seed=3)
@@ -659,7 +707,8 @@ def test_first_order_loop_has_the_bits_of_scipy_lfilter() -> None:
 
     rng = np.random.default_rng(20261218)
     for trial in range(120):
-        m, c = int(rng.integers(1, 1500)), int(rng.integers(0, 20))
+        # up to 40 columns: the loop over elements, and over rows (above 16 columns)
+        m, c = int(rng.integers(1, 1500)), int(rng.integers(0, 41))
         rho = float(rng.random()) if trial % 5 else float(np.exp(-10.0 * rng.random()))
         b0 = math.sqrt(1.0 - rho * rho) * float(5.0 * rng.random())
         if c == 0:

@@ -89,9 +89,23 @@ def _first_order_loop(b0: float, rho: float, x: FloatArray, zi: ArrayLike) -> Fl
     (-rho) y[n]``; in IEEE arithmetic the second is ``rho y[n]`` exactly (but for the sign of
     an exact zero), so each column is that loop on Python floats (doubles, no fused
     multiply-add), and the result has scipy's bits (``tests/test_simulate.py`` checks it
-    against scipy on random filters, states and shapes).
+    against scipy on random filters, states and shapes). More than :data:`_ROW_LOOP_COLUMNS`
+    columns (the LOS and shadowing states of many gNBs, the multipath states of every link and
+    path) run as one loop over the rows instead, each step two NumPy operations on a row: the
+    same additions and products on every element, in the same order (so the same bits), at
+    about 2 ms per 1000 rows whatever the width, against 0.13 us per element for the loop on
+    floats.
     """
     bx = b0 * x
+    if bx.ndim > 1 and bx.size > _ROW_LOOP_COLUMNS * bx.shape[0]:
+        rows = bx.reshape(bx.shape[0], -1)
+        out = np.empty_like(rows)
+        zs = np.array(zi, dtype=np.float64).reshape(-1)
+        add, mul = np.add, np.multiply
+        for xn, yn in zip(rows, out, strict=True):
+            add(zs, xn, out=yn)  # y[n] = z + b0 x[n]
+            mul(yn, rho, out=zs)  # z = rho y[n]
+        return out.reshape(bx.shape)
     if bx.ndim == 1:
         cols = [bx.tolist()]
         state = [float(np.asarray(zi, dtype=np.float64).reshape(-1)[0])]
@@ -106,6 +120,10 @@ def _first_order_loop(b0: float, rho: float, x: FloatArray, zi: ArrayLike) -> Fl
             z = rho * z
     y = np.array(cols, dtype=np.float64).T
     return np.ascontiguousarray(y.reshape(bx.shape))
+
+
+#: columns above which :func:`_first_order_loop` loops over rows (NumPy) instead of elements
+_ROW_LOOP_COLUMNS = 16
 
 
 def _ndtr(z: FloatArray) -> FloatArray:
