@@ -192,6 +192,10 @@ def test_denoise_robust_fde_writes_the_excluded_anchors(tmp_path: Path) -> None:
     schema = json.loads(
         (Path(__file__).parents[1] / "schemas" / "tdoa.PositionEstimate.json").read_text()
     )
+    # what jsonschema.validate does for every message, with the schema checked once, not 80 times
+    validator_cls = jsonschema.validators.validator_for(schema)
+    validator_cls.check_schema(schema)
+    validator = validator_cls(schema)
     msgs: dict[str, list[dict[str, object]]] = {}
     meta: dict[str, str] = {}
     with open(path, "rb") as f:
@@ -205,7 +209,7 @@ def test_denoise_robust_fde_writes_the_excluded_anchors(tmp_path: Path) -> None:
     assert meta["robust"] == "fde"
     n_excl = 0
     for m in fde:
-        jsonschema.validate(m, schema)
+        validator.validate(m)
         ex = m["excluded_dl_prs_id"]
         assert isinstance(ex, list) and set(ex) <= set(m["dl_prs_id"])  # type: ignore[arg-type]
         n_excl += bool(ex)
