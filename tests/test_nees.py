@@ -10,6 +10,9 @@ was ~38, ivw's ~93, median's ~98, AGES's ~12.5. The interval below, [2, 4.5], is
 
 from __future__ import annotations
 
+import copy
+import functools
+
 import numpy as np
 import pytest
 
@@ -22,6 +25,7 @@ from tdoa_cli.estimation.pipeline import (
     reference_share_estimate,
     run_chain,
 )
+from tdoa_cli.model.batch import Deployment, WindowBatch
 from tdoa_cli.sim.simulator import Simulation, config_from_dict
 
 NEES_INTERVAL = (2.0, 4.5)
@@ -38,13 +42,25 @@ CHAINS: tuple[Chain, ...] = (
 )
 
 
+@functools.cache
+def _simulated(options: tuple[tuple[str, object], ...]) -> tuple[Deployment, list[WindowBatch]]:
+    """The deployment and batches of a seeded run, simulated once for all the tests of the file
+    (the 34 NEES tests read the same eight runs)."""
+    sim = Simulation(config_from_dict(dict(options)))
+    return sim.deployment, list(sim.batches())
+
+
+def _run(**options: object) -> tuple[Deployment, list[WindowBatch]]:
+    """:func:`_simulated`, as fresh copies (a test cannot change what the next one reads)."""
+    return copy.deepcopy(_simulated(tuple(sorted(options.items()))))
+
+
 def _nees(chain: Chain, cfg: PipelineConfig) -> tuple[float, int, int]:
     """Mean NEES over the seeds' windows, the fixes with a known covariance, and all fixes."""
     total, known, solved = 0.0, 0, 0
     for seed in SEEDS:
-        sim = Simulation(config_from_dict({"k": 8, "n_windows": 120, "seed": seed}))
-        dep = sim.deployment
-        for batch in sim.batches():
+        dep, batches = _run(k=8, n_windows=120, seed=seed)
+        for batch in batches:
             res = run_chain(batch, dep, chain, cfg, prepare(batch, dep, cfg))
             assert batch.truth_pos_m is not None
             err = res.fixes.position_m - batch.truth_pos_m[:, -1, :]
@@ -133,13 +149,8 @@ def _rstd_nees(chain: Chain, cfg: PipelineConfig, alt_m: float = 30.0) -> tuple[
     """Mean NEES of ``chain`` on seeded RSTD logs (K = 8, as :func:`_nees`)."""
     total, known, solved = 0.0, 0, 0
     for seed in SEEDS:
-        sim = Simulation(
-            config_from_dict(
-                {"k": 8, "n_windows": 120, "seed": seed, "kind": "rstd", "altitude_m": alt_m}
-            )
-        )
-        dep = sim.deployment
-        for batch in sim.batches():
+        dep, batches = _run(k=8, n_windows=120, seed=seed, kind="rstd", altitude_m=alt_m)
+        for batch in batches:
             res = run_chain(batch, dep, chain, cfg, prepare(batch, dep, cfg))
             assert batch.truth_pos_m is not None
             err = res.fixes.position_m - batch.truth_pos_m[:, -1, :]
