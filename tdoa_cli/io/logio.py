@@ -309,6 +309,7 @@ def chunk_records(chunk: Chunk) -> list[Any]:
     append = out.append
     head = _RECORD_HEAD.unpack_from
     fixed = _MESSAGE_HEAD.unpack_from
+    view: io.BytesIO | None = None
     pos = 0
     while pos < end:
         if pos + _RECORD_HEAD_BYTES > end:
@@ -338,8 +339,13 @@ def chunk_records(chunk: Chunk) -> list[Any]:
             )
         elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
             # parsed as breakup_chunk parses it: from here to the end of the chunk (its fields
-            # are read one by one; a damaged inner length reads on into the next record)
-            stream = ReadDataStream(io.BytesIO(data[start:]))
+            # are read one by one; a damaged inner length reads on into the next record); the
+            # chunk's bytes are shared, not copied from here on (a copy per record made a chunk
+            # of many channels quadratic: 0.58 s for the 23 626 channels of a 1 MB chunk)
+            if view is None:
+                view = io.BytesIO(data)
+            view.seek(start)
+            stream = ReadDataStream(view)
             try:
                 rec = Schema.read(stream) if opcode == Opcode.SCHEMA else Channel.read(stream)
             except _DAMAGE_ERRORS:
