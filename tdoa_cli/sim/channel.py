@@ -331,6 +331,19 @@ def draw_rician_paths(
 
     Returns ``(k_factor [...], scatter [..., P] complex, delays_s [..., P])``.
     """
+    u, g = _rician_variates(rng, shape, k_min, k_max, n_paths, uniforms)
+    return _rician_paths(u, g, k_min, k_max, n_paths, max_delay_s)
+
+
+def _rician_variates(
+    rng: np.random.Generator,
+    shape: tuple[int, ...],
+    k_min: float,
+    k_max: float,
+    n_paths: int,
+    uniforms: FloatArray | None,
+) -> tuple[FloatArray, FloatArray]:
+    """Check the options and draw the variates of :func:`draw_rician_paths`: ``(u, g)``."""
     if not 0 <= k_min <= k_max:
         raise ConfigError(f"Rician K range must satisfy 0 <= k_min <= k_max, got {k_min}, {k_max}")
     if n_paths < 0:
@@ -342,6 +355,16 @@ def draw_rician_paths(
         if u.shape != (*shape, 1 + n_paths):
             raise ConfigError(f"uniforms must have shape {(*shape, 1 + n_paths)}, got {u.shape}")
     g = rng.standard_normal((*shape, n_paths, 2))
+    return u, g
+
+
+def _rician_paths(
+    u: FloatArray, g: FloatArray, k_min: float, k_max: float, n_paths: int, max_delay_s: float
+) -> tuple[FloatArray, NDArray[np.complex128], FloatArray]:
+    """Return the channels ``(k_factor, scatter, delays_s)`` of the variates ``u``, ``g``.
+
+    Element by element, so the channels of a subset of the rows are those rows' channels.
+    """
     kf = k_min + (k_max - k_min) * u[..., 0]
     tau = max_delay_s * u[..., 1:]
     a = (g[..., 0] + 1j * g[..., 1]) * np.sqrt(0.5 / max(n_paths, 1))
@@ -431,27 +454,32 @@ def draw_rician_gain_and_delay(
     delay_s : FloatArray
         ``[...]`` mean excess delays (s).
     """
-    kf, a, tau = draw_rician_paths(
-        rng,
-        shape,
-        k_min=k_min,
-        k_max=k_max,
-        n_paths=n_paths,
-        max_delay_s=max_delay_s,
-        uniforms=uniforms,
-    )
+    if rows is None:
+        kf, a, tau = draw_rician_paths(
+            rng,
+            shape,
+            k_min=k_min,
+            k_max=k_max,
+            n_paths=n_paths,
+            max_delay_s=max_delay_s,
+            uniforms=uniforms,
+        )
+        if n_paths == 0:
+            return np.ones(shape), np.zeros(shape)
+        return _rician_gain_and_delay(kf, a, tau, num_subcarriers, spacing_hz, with_delay)
+    u, g = _rician_variates(rng, shape, k_min, k_max, n_paths, uniforms)
     if n_paths == 0:
         return np.ones(shape), np.zeros(shape)
-    if rows is not None:
-        sel = np.asarray(rows, dtype=bool)
-        if sel.shape != shape[:1]:
-            raise ConfigError(f"rows must have shape {shape[:1]}, got {sel.shape}")
-        gain, delay = np.ones(shape), np.zeros(shape)
-        gain[sel], delay[sel] = _rician_gain_and_delay(
-            kf[sel], a[sel], tau[sel], num_subcarriers, spacing_hz, with_delay
-        )
-        return gain, delay
-    return _rician_gain_and_delay(kf, a, tau, num_subcarriers, spacing_hz, with_delay)
+    sel = np.asarray(rows, dtype=bool)
+    if sel.shape != shape[:1]:
+        raise ConfigError(f"rows must have shape {shape[:1]}, got {sel.shape}")
+    gain, delay = np.ones(shape), np.zeros(shape)
+    # the channels of the selected rows only (the others' variates are drawn, never used)
+    kf, a, tau = _rician_paths(u[sel], g[sel], k_min, k_max, n_paths, max_delay_s)
+    gain[sel], delay[sel] = _rician_gain_and_delay(
+        kf, a, tau, num_subcarriers, spacing_hz, with_delay
+    )
+    return gain, delay
 
 
 def _rician_gain_and_delay(
