@@ -285,13 +285,70 @@ _RECORD_HEAD_BYTES = 9
 _MESSAGE_FIXED_BYTES = 22
 
 
+_U16_U16 = struct.Struct("<HH")
+_U32 = struct.Struct("<I")
+
+
+def _chunk_channel(data: bytes, start: int, end: int) -> Channel | None:
+    """Return the channel record in ``data[start:end]``, or None unless it is laid out exactly.
+
+    Exactly: every field as ``mcap``'s ``Channel.read`` reads it (u16 id, u16 schema id, the
+    topic and message encoding as u32-prefixed UTF-8, a u32 byte length of the metadata, then
+    prefixed key and value strings while the metadata lasts) within the record, filling it to
+    its last byte. Then ``Channel.read`` reads the same bytes and gives the same record; any
+    other record (None) is left to it, which names the damage (:func:`chunk_records`). One
+    ``struct`` unpack per field instead of the reader's stream reads.
+    """
+    if start + 8 > end:
+        return None
+    cid, sid = _U16_U16.unpack_from(data, start)
+    at = start + 4
+    strings: list[str] = []
+    try:
+        for _ in range(2):
+            if at + 4 > end:
+                return None
+            (n,) = _U32.unpack_from(data, at)
+            at += 4
+            if at + n > end:
+                return None
+            strings.append(str(data[at : at + n], "utf-8"))
+            at += n
+        if at + 4 > end:
+            return None
+        (n,) = _U32.unpack_from(data, at)
+        at += 4
+        stop = at + n
+        metadata: dict[str, str] = {}
+        while at < stop:
+            pair = []
+            for _ in range(2):
+                if at + 4 > end:
+                    return None
+                (n,) = _U32.unpack_from(data, at)
+                at += 4
+                if at + n > end:
+                    return None
+                pair.append(str(data[at : at + n], "utf-8"))
+                at += n
+            metadata[pair[0]] = pair[1]
+    except UnicodeDecodeError:
+        return None
+    if at != end:
+        return None
+    return Channel(
+        id=cid, topic=strings[0], message_encoding=strings[1], metadata=metadata, schema_id=sid
+    )
+
+
 def chunk_records(chunk: Chunk) -> list[Any]:
     """Return the records of an uncompressed chunk, as ``mcap.stream_reader.breakup_chunk`` does.
 
     The same records (``Message``, ``Schema``, ``Channel``; other opcodes skipped) and the same
     CRC check, with the messages parsed by one ``struct`` unpack each instead of the reader's
-    field-by-field stream reads (about a third of a ``report`` pass, ``docs/benchmarks.md``).
-    Schemas and channels in a chunk are rare and parsed by ``mcap`` itself. A CRC mismatch is
+    field-by-field stream reads (about a third of a ``report`` pass, ``docs/benchmarks.md``),
+    and the channels likewise when laid out exactly (:func:`_chunk_channel`); schemas, and
+    channels that are not, are parsed by ``mcap`` itself. A CRC mismatch is
     left to ``breakup_chunk``, which raises its ``CRCValidationError``. Records that are not laid
     out as the specification says (a record running past the chunk's end, a message shorter than
     its fixed fields, an opcode a chunk does not hold, e.g. the reserved 0x00 of a run of zeros, a
@@ -337,6 +394,8 @@ def chunk_records(chunk: Chunk) -> list[Any]:
                     sequence,
                 )
             )
+        elif opcode == Opcode.CHANNEL and (ch := _chunk_channel(data, start, pos)) is not None:
+            append(ch)
         elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
             # parsed as breakup_chunk parses it: from here to the end of the chunk (its fields
             # are read one by one; a damaged inner length reads on into the next record); the
