@@ -344,6 +344,55 @@ def test_message_padded_with_whitespace_is_refused(tmp_path: Path, compression: 
     assert r.exit_code == 1 and want in r.stderr, r.stderr
 
 
+def test_a_chunk_channel_is_read_as_mcap_reads_it() -> None:
+    """``logio._chunk_channel`` (one unpack per field) against ``mcap``'s ``Channel.read`` on
+    seeded damaged channel records (bytes changed, inserted, deleted; the record cut short):
+    it returns a channel exactly when ``mcap`` reads one that fills the record, the same one."""
+    import io
+    import random
+
+    from mcap.data_stream import ReadDataStream, RecordBuilder
+    from mcap.records import Channel
+
+    rng = random.Random(1218)
+    bodies = []
+    for i in range(24):
+        b = RecordBuilder()
+        meta = {f"k{j}" * (i % 3): "v\u00fc" * (i % 4) for j in range(i % 5)}
+        Channel(id=i, topic=f"/t/{i}" + "\u00e9" * (i % 2), message_encoding="json" * (i % 2),
+                metadata=meta, schema_id=i % 3).write(b)
+        bodies.append(b.end()[9:])  # the record without its opcode and length
+    found = {True: 0, False: 0}
+    for trial in range(2000):
+        body = bytearray(rng.choice(bodies))
+        end = len(body)
+        if trial % 10:  # the undamaged record every tenth case
+            what, j = rng.randrange(4), rng.randrange(len(body))
+            if what == 0:
+                body[j] = rng.choice([0, 1, 0x7F, 0x80, 0xC3, 0xFF, rng.randrange(256)])
+            elif what == 1:
+                body[j:j] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 6)))
+            elif what == 2:
+                del body[j : j + rng.randint(1, 6)]
+            end = len(body) if what else end
+            if what == 3:
+                end = j  # the record's length claims fewer bytes than its fields
+        data = bytes(body) + bytes(rng.randrange(256) for _ in range(8))  # the next record
+        stream = ReadDataStream(io.BytesIO(data))
+        try:
+            ref = Channel.read(stream)
+        except Exception:  # what chunk_records names as damage
+            ref = None
+        exact = ref is not None and stream.count == end
+        got = logio._chunk_channel(data, 0, end)
+        assert (got is not None) == exact, (trial, got, ref)
+        assert got is None or got == ref, trial
+        if trial % 10 == 0:
+            assert got is not None, trial
+        found[exact] += 1
+    assert found[True] > 300 and found[False] > 300, found
+
+
 def _raw_chunk_log(path: Path, records: bytes, compression: str, claim: int | None = None) -> Path:
     """An MCAP whose one chunk holds ``records`` (any bytes; claimed honestly or ``claim``) and a
     footer."""
