@@ -506,6 +506,43 @@ def test_per_deployment_totals_equal_the_dense_product(statistic, runs, deployme
         np.testing.assert_allclose(got[:3], ref[:3], rtol=1e-12, atol=0)
 
 
+@pytest.mark.parametrize(
+    ("statistic", "unit"),
+    [(s, u) for s in ("mean", "rmse", "mean-of-ratios") for u in ("deployment", "window")]
+    + [("median", "window")],  # the cluster bootstrap supports the ratio statistics only
+)
+def test_all_rows_at_once_equal_row_by_row_bit_for_bit(statistic, unit):
+    """_aggregate computes every row's statistics at once (_ratio_ci_many, _finite_stats_many);
+    each row must be exactly what the row-by-row functions give, with unsolved runs, rows with
+    no finite value, a zero baseline, rows without any paired run, and no bootstrap."""
+    rng = np.random.default_rng(1717)
+    runs = 40
+    cfg = ev.StudyConfig(
+        runs=runs, deployments=4, n_boot=250, seed=5, statistic=statistic, ci_unit=unit
+    )
+    base = rng.gamma(2.0, 3.0, (9, runs))
+    chain = base * rng.uniform(0.3, 1.2, (9, runs))
+    chain[2, rng.choice(runs, 5, replace=False)] = np.nan
+    chain[3] = np.nan
+    base[4, rng.choice(runs, 3, replace=False)] = np.inf
+    base[5, 7] = 0.0
+    chain[6, :] = np.nan
+    base[6, :] = 1.0
+    base[7, :] = np.nan
+    for weights in (ev._bootstrap_weights(cfg), None):
+        got = ev._ratio_ci_many(chain, base, weights, cfg)
+        for i in range(chain.shape[0]):
+            want = ev._ratio_ci(chain[i], base[i], weights, cfg)
+            row = tuple(float(g[i]) for g in got[:3]) + (int(got[3][i]),)
+            assert np.array_equal(row, want, equal_nan=True), (i, row, want)
+    stats = ev._finite_stats_many(chain)
+    for i in range(chain.shape[0]):
+        want = ev._finite_stats(chain[i])
+        assert np.array_equal([s[i] for s in stats], want, equal_nan=True), i
+    empty = ev._ratio_ci_many(chain[:0], base[:0], ev._bootstrap_weights(cfg), cfg)
+    assert all(e.shape == (0,) for e in empty)
+
+
 def test_study_intervals_equal_the_dense_product(small_result):
     """Every row of a study (deployment unit) against the dense reference on its errors."""
     cfg = small_result.config

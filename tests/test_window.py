@@ -349,3 +349,39 @@ def test_small_batches_evaluate_bit_for_bit_as_large_ones(
             for g, wv in zip(got, want, strict=True):
                 assert g.shape == wv.shape
                 assert np.array_equal(g, wv), (b, newton)
+
+
+def test_positive_pivots_is_the_smallest_eigenvalue_test() -> None:
+    """lsq._prefer_pd tests large batches by the pivots of a symmetric elimination instead of
+    the smallest eigenvalue: both must give the same answer on every matrix that is not within
+    rounding of singular (positive definite, indefinite, and the window estimator's 6x6 shape
+    with a zero velocity block made definite by the ridge of an unobservable velocity), and
+    _prefer_pd must pick the same matrices on either side of the batch-size threshold."""
+    from tdoa_cli.estimation import lsq
+
+    rng = np.random.default_rng(1704)
+    for s in (2, 3, 5, 6):
+        b = 400
+        a = rng.normal(size=(b, s, s + 2)) * rng.uniform(0.01, 100.0, (b, 1, 1))
+        m = a @ a.transpose(0, 2, 1)
+        m[::3] -= rng.uniform(0.0, 3.0, (len(m[::3]), 1, 1)) * np.eye(s) * np.abs(m[::3]).max()
+        if s == 6:
+            m[1::5, 3:, :] = 0.0
+            m[1::5, :, 3:] = 0.0
+            m[1::5, 3:, 3:] = np.eye(3)
+        lam = np.linalg.eigvalsh(m)
+        clear = np.abs(lam[:, 0]) > 1e-9 * np.abs(lam).max(axis=1)
+        want = lam[:, 0] > 0
+        got = lsq._positive_pivots(m)
+        assert clear.sum() > 0.9 * b
+        assert 0 < want[clear].sum() < clear.sum()
+        assert np.array_equal(got[clear], want[clear]), s
+    h = m[:64]
+    alt = np.zeros_like(h)
+    vfix = np.zeros(len(h), dtype=bool)
+    big = lsq._prefer_pd(h, alt, vfix)
+    small = np.concatenate(
+        [lsq._prefer_pd(h[i : i + 8], alt[:8], vfix[:8]) for i in range(0, 64, 8)]
+    )
+    assert len(h) >= lsq.PIVOT_TEST_MIN_BATCH > 8
+    assert np.array_equal(big, small)

@@ -107,6 +107,7 @@ from tdoa_cli.sim.simulator import (
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.int64]
 
 __all__ = [
     "BOUND_IDS",
@@ -863,6 +864,82 @@ def _finite_stats(x: FloatArray) -> tuple[float, float, float, float]:
     return (float(v.mean()), float(p50), float(np.sqrt(np.mean(v * v))), float(p90))
 
 
+def _finite_stats_many(x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """:func:`_finite_stats` of every row of ``x`` ``[R, runs]``: mean, median, RMS, p90 ``[R]``.
+
+    Rows without a non-finite value in one vectorised pass (a reduction or percentile along
+    the last axis of a C-ordered array runs each row as the one-dimensional call does, so
+    the values are the same to the bit; tested), the others row by row.
+    """
+    out = np.empty((4, x.shape[0]))
+    full = np.isfinite(x).all(axis=1)
+    if full.any():
+        v = x[full]
+        out[0, full] = v.mean(axis=1)
+        out[1:4:2, full] = np.percentile(v, [50.0, 90.0], axis=1)
+        out[2, full] = np.sqrt(np.mean(v * v, axis=1))
+    for i in np.flatnonzero(~full):
+        out[:, i] = _finite_stats(x[i])
+    return out[0], out[1], out[2], out[3]
+
+
+def _ratio_ci_many(
+    chain: FloatArray, base: FloatArray, weights: _Replicates | None, cfg: StudyConfig
+) -> tuple[FloatArray, FloatArray, FloatArray, IntArray]:
+    """:func:`_ratio_ci` of every row of ``chain`` and ``base`` ``[R, runs]``, each ``[R]``.
+
+    The ratio estimators (mean, rmse, mean-of-ratios) with the row sums and the replicates'
+    percentiles computed for all rows at once (the same values as row by row, tested); the
+    replicate totals stay one matrix-vector product per row (a matrix product would sum in
+    another order). The median and p90 statistics go row by row.
+    """
+    r = chain.shape[0]
+    ratio, lo, hi = np.full(r, np.nan), np.full(r, np.nan), np.full(r, np.nan)
+    n_ok = np.zeros(r, dtype=np.int64)
+    if r == 0:
+        return ratio, lo, hi, n_ok
+    if cfg.statistic in ("median", "p90"):
+        for i in range(r):
+            ratio[i], lo[i], hi[i], n_ok[i] = _ratio_ci(chain[i], base[i], weights, cfg)
+        return ratio, lo, hi, n_ok
+    ok = np.isfinite(chain) & np.isfinite(base)
+    if cfg.statistic == "mean-of-ratios":
+        ok = ok & (base > 0)
+        num = np.where(ok, chain / np.where(ok, base, 1.0), 0.0)
+        den = ok.astype(np.float64)
+    else:
+        c = np.where(ok, chain, 0.0)
+        b = np.where(ok, base, 0.0)
+        num, den = (c * c, b * b) if cfg.statistic == "rmse" else (c, b)
+    n_ok = ok.sum(axis=1).astype(np.int64)
+    sn, sd = num.sum(axis=1), den.sum(axis=1)
+    point = np.full(r, np.nan)
+    np.divide(sn, sd, out=point, where=sd > 0)
+    if cfg.statistic == "rmse":
+        point = np.sqrt(point)
+    has = n_ok > 0
+    ratio[has] = point[has]
+    if weights is None:
+        return ratio, lo, hi, n_ok
+    rows = np.flatnonzero(has)
+    reps = np.full((rows.size, weights.unit_weights.shape[0]), np.nan)
+    for j, row in enumerate(rows.tolist()):
+        rn, rd = weights.totals(num[row]), weights.totals(den[row])
+        np.divide(rn, rd, out=reps[j], where=rd > 0)
+    if cfg.statistic == "rmse":
+        reps = np.sqrt(reps)
+    a = 1.0 - float(cfg.ci)
+    qs = [100.0 * a / 2.0, 100.0 * (1.0 - a / 2.0)]
+    full = np.isfinite(reps).all(axis=1)
+    if full.any():
+        lo[rows[full]], hi[rows[full]] = np.percentile(reps[full], qs, axis=1)
+    for j in np.flatnonzero(~full).tolist():
+        v = reps[j][np.isfinite(reps[j])]
+        if v.size:
+            lo[rows[j]], hi[rows[j]] = np.percentile(v, qs)
+    return ratio, lo, hi, n_ok
+
+
 ProgressFn = Callable[[int, int | None], None]
 
 
@@ -1350,7 +1427,6 @@ def run_study(
 
 def _aggregate(cfg: StudyConfig, methods: Sequence[Method], store: _Store) -> list[dict[str, Any]]:
     weights = _bootstrap_weights(cfg)
-    rows: list[dict[str, Any]] = []
     entries: list[tuple[str, str, str]] = [(BASELINE_ID, "baseline", BASELINE.label)]
     entries += [(m.id, "method", m.label) for m in methods]
     if cfg.with_bounds:
@@ -1381,50 +1457,64 @@ def _aggregate(cfg: StudyConfig, methods: Sequence[Method], store: _Store) -> li
             if m.chain.estimator in FLIGHT_ESTIMATORS
         ]
     rms_cfg = replace(cfg, statistic="rmse")
+    # every row's inputs first, then each statistic for all rows at once (_ratio_ci_many,
+    # _finite_stats_many: the same values as row by row, with fewer numpy calls)
+    specs: list[tuple[Scenario, int, str, str, str]] = []
     for sc in cfg.scenarios:
         for k in cfg.ks:
-            base3 = store.err3[(sc.name, BASELINE_ID, k)]
-            base_mean = _finite_stats(base3)[0]
-            local = np.isfinite(store.err3[(sc.name, BOUND_IDS[0], k)]) if cfg.with_bounds else None
-            for mid, role, label in entries:
-                e3 = store.err3[(sc.name, mid, k)]
-                eh = store.errh[(sc.name, mid, k)]
-                # a bound is on the mean squared error: its rows compare RMS with RMS
-                row_cfg = rms_cfg if role == "bound" else cfg
-                ratio, lo, hi, n_ok = _ratio_ci(e3, base3, weights, row_cfg)
-                mean3, med3, rmse3, p903 = _finite_stats(e3)
-                # RMSE ratio over the windows the bound rows use (where the bounds are local)
-                if role == "bound":
-                    rmse_ratio = ratio
-                elif local is not None:
-                    rmse_ratio = _ratio_ci(np.where(local, e3, np.nan), base3, None, rms_cfg)[0]
-                else:
-                    rmse_ratio = _ratio_ci(e3, base3, None, rms_cfg)[0]
-                rows.append(
-                    {
-                        "scenario": sc.name,
-                        "altitude_m": sc.altitude_m,
-                        "speed_kmh": sc.speed_kmh,
-                        "kind": cfg.kind,
-                        "k": k,
-                        "method": mid,
-                        "role": role,
-                        "label": label,
-                        "statistic": row_cfg.statistic,
-                        "norm_err": ratio,
-                        "ci_low": lo,
-                        "ci_high": hi,
-                        "norm_rmse": rmse_ratio,
-                        "mean_err_3d_m": mean3,
-                        "mean_err_h_m": _finite_stats(eh)[0],
-                        "median_err_3d_m": med3,
-                        "rmse_3d_m": rmse3,
-                        "p90_err_3d_m": p903,
-                        "base_mean_err_3d_m": base_mean,
-                        "n_runs": n_ok,
-                        "n_unsolved": int(np.count_nonzero(~np.isfinite(e3))),
-                    }
-                )
+            specs += [(sc, k, mid, role, label) for mid, role, label in entries]
+    e3s = np.stack([store.err3[(sc.name, mid, k)] for sc, k, mid, _, _ in specs])
+    ehs = np.stack([store.errh[(sc.name, mid, k)] for sc, k, mid, _, _ in specs])
+    bases = np.stack([store.err3[(sc.name, BASELINE_ID, k)] for sc, k, _, _, _ in specs])
+    is_bound = np.array([role == "bound" for _, _, _, role, _ in specs], dtype=bool)
+    stats3 = _finite_stats_many(e3s)
+    mean_h = _finite_stats_many(ehs)[0]
+    base_mean = _finite_stats_many(bases)[0]
+    ratio = np.empty(len(specs))
+    lo = np.empty(len(specs))
+    hi = np.empty(len(specs))
+    n_ok = np.empty(len(specs), dtype=np.int64)
+    for sel, row_cfg in ((~is_bound, cfg), (is_bound, rms_cfg)):
+        ratio[sel], lo[sel], hi[sel], n_ok[sel] = _ratio_ci_many(
+            e3s[sel], bases[sel], weights, row_cfg
+        )
+    # RMSE ratio over the windows the bound rows use (where the bounds are local)
+    if cfg.with_bounds:
+        local = np.stack(
+            [np.isfinite(store.err3[(sc.name, BOUND_IDS[0], k)]) for sc, k, _, _, _ in specs]
+        )
+        masked = np.where(local, e3s, np.nan)
+    else:
+        masked = e3s
+    rmse_ratio = np.where(is_bound, ratio, _ratio_ci_many(masked, bases, None, rms_cfg)[0])
+    unsolved = np.count_nonzero(~np.isfinite(e3s), axis=1)
+    rows: list[dict[str, Any]] = []
+    for i, (sc, k, mid, role, label) in enumerate(specs):
+        rows.append(
+            {
+                "scenario": sc.name,
+                "altitude_m": sc.altitude_m,
+                "speed_kmh": sc.speed_kmh,
+                "kind": cfg.kind,
+                "k": k,
+                "method": mid,
+                "role": role,
+                "label": label,
+                "statistic": rms_cfg.statistic if role == "bound" else cfg.statistic,
+                "norm_err": float(ratio[i]),
+                "ci_low": float(lo[i]),
+                "ci_high": float(hi[i]),
+                "norm_rmse": float(rmse_ratio[i]),
+                "mean_err_3d_m": float(stats3[0][i]),
+                "mean_err_h_m": float(mean_h[i]),
+                "median_err_3d_m": float(stats3[1][i]),
+                "rmse_3d_m": float(stats3[2][i]),
+                "p90_err_3d_m": float(stats3[3][i]),
+                "base_mean_err_3d_m": float(base_mean[i]),
+                "n_runs": int(n_ok[i]),
+                "n_unsolved": int(unsolved[i]),
+            }
+        )
     return rows
 
 

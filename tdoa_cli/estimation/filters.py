@@ -607,6 +607,40 @@ def _kalman_response(
     return out, init[:, None, :] & np.isfinite(out)
 
 
+def _des_response(
+    r: FloatArray, ok: BoolArray, t: FloatArray, *, alpha: float, beta: float, output: str
+) -> tuple[FloatArray, BoolArray]:
+    """Latest ``des`` output of every unit impulse (see :func:`_f_des`).
+
+    Which instances start or update the recursion depends on the validity only: it runs once
+    per window, the level and trend once per impulse, with :func:`_f_des`'s operations in its
+    order (impulse ``j``'s level and trend are exactly zero before ``j``, so they are not
+    computed there).
+    """
+    b, kk, n = ok.shape
+    level = np.zeros((b, kk, n))
+    trend = np.zeros((b, kk, n))
+    init = np.zeros((b, n), dtype=bool)
+    for k in range(kk):
+        lv, tr = level[:, : k + 1, :], trend[:, : k + 1, :]
+        v = ok[:, k, :]
+        x = np.zeros((b, k + 1, n))
+        x[:, k, :] = np.where(v, 1.0, 0.0)
+        vb = v[:, None, :]
+        forecast = lv + tr
+        obs = np.where(vb, x, forecast)
+        new_level = alpha * obs + (1.0 - alpha) * forecast
+        new_trend = beta * (new_level - lv) + (1.0 - beta) * tr
+        start = (v & ~init)[:, None, :]
+        ib = init[:, None, :]
+        level[:, : k + 1, :] = np.where(start, x, np.where(ib, new_level, lv))
+        trend[:, : k + 1, :] = np.where(start, 0.0, np.where(ib, new_trend, tr))
+        init = init | v
+    est = level + trend if output == "level+trend" else level
+    out = np.where(init[:, None, :], est, np.nan)
+    return out, init[:, None, :] & np.isfinite(out)
+
+
 def _poly_latest_response(
     w: FloatArray, ok: BoolArray, t: FloatArray, *, order: int, window: int
 ) -> tuple[FloatArray, BoolArray]:
@@ -673,6 +707,7 @@ def _wls_trend_response(
 #: its validity)``, the same arithmetic as the filter's run on each impulse.
 _IMPULSE_RESPONSES: dict[str, Callable[..., tuple[FloatArray, BoolArray]]] = {
     "es": _es_response,
+    "des": _des_response,
     "ages": _ages_response,
     "kalman": _kalman_response,
     "savgol": _savgol_response,

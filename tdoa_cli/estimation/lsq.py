@@ -394,9 +394,42 @@ def _prefer_pd(h: FloatArray, a: FloatArray, vfix: BoolArray) -> FloatArray:
         if vfix.any():
             test[vfix, 3:, 3:] += np.eye(3)
         fin = np.asarray(np.isfinite(test).all(axis=(1, 2)), dtype=bool)
-        lam = np.linalg.eigvalsh(np.where(fin[:, None, None], test, 0.0))
-        pd = fin & (lam[:, 0] > 0)
+        safe = np.where(fin[:, None, None], test, 0.0)
+        if h.shape[0] >= PIVOT_TEST_MIN_BATCH:
+            pd = fin & _positive_pivots(safe)
+        else:
+            pd = fin & (np.linalg.eigvalsh(safe)[:, 0] > 0)
     return np.where(pd[:, None, None], h, a)
+
+
+#: From this many matrices on, :func:`_prefer_pd` tests positive definiteness by the pivots of
+#: a symmetric elimination (:func:`_positive_pivots`, about 10x cheaper than LAPACK's
+#: eigenvalues for the window estimator's full batches), below by the smallest eigenvalue
+#: (cheaper there: the elimination is a fixed number of numpy calls; measured in
+#: ``docs/benchmarks.md``, fourth round).
+PIVOT_TEST_MIN_BATCH = 32
+
+
+def _positive_pivots(m: FloatArray) -> BoolArray:
+    """Return whether each finite symmetric matrix of ``m`` ``[B, S, S]`` is positive definite.
+
+    Symmetric Gaussian elimination without pivoting (the pivots of ``L D L^T``), vectorised
+    with the batch on the last axis: a symmetric matrix is positive definite exactly when every
+    pivot is positive. In floating point this agrees with the sign of the smallest eigenvalue
+    except for matrices within rounding of singular, where either answer is as good (the
+    caller then keeps the Newton matrix or the Gauss-Newton one, and both steps are damped).
+    """
+    s = m.shape[-1]
+    w = np.ascontiguousarray(m.transpose(1, 2, 0))  # [S, S, B]
+    ok = np.ones(m.shape[0], dtype=bool)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        for k in range(s):
+            piv = w[k, k]
+            ok &= piv > 0
+            if k + 1 < s:
+                f = w[k + 1 :, k] / np.where(piv > 0, piv, 1.0)
+                w[k + 1 :, k + 1 :] -= f[:, None, :] * w[None, k, k + 1 :]
+    return ok
 
 
 def _solve_lin(m: FloatArray, g: FloatArray) -> FloatArray:
