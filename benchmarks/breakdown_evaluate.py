@@ -12,7 +12,7 @@ estimator (``window_estimator``: ``robust_solve_window``, and ``solve_window_pri
 window methods are fitted in one call), the snapshot solver
 (``snapshot_solver``: ``robust_solve``), the filtered-error model of the snapshot chains
 (``error_model``, mostly ``filters.latest_weights``), the chains' latest estimates
-(``latest_estimates``), the bounds (``bounds``: ``position_bounds``) and the preparation
+(``latest_estimates``), the bounds (``bounds``: ``position_bounds``, or ``position_bounds_priors``) and the preparation
 (``prepare``). The parts do not nest, except that ``sim_block`` includes the summary pass.
 Prints one JSON line: CPU seconds per deployment, total and per part.
 """
@@ -61,7 +61,9 @@ def main() -> None:
     _timed(robust, "robust_solve", "snapshot_solver")
     _timed(pipeline, "filtered_error_model", "error_model")
     _timed(filters, "latest_estimates", "latest_estimates")
-    _timed(study, "position_bounds", "bounds")
+    for name in ("position_bounds", "position_bounds_priors"):  # whichever the tree uses
+        if hasattr(study, name):
+            _timed(study, name, "bounds")
     _timed(study, "prepare", "prepare")
     cfg = study.StudyConfig()
     study._run_deployment(cfg, 0)  # warm-up

@@ -10,13 +10,16 @@ from tdoa_cli.errors import ConfigError
 from tdoa_cli.estimation.bounds import (
     crlb_snapshot,
     crlb_window,
+    crlb_window_priors,
     fisher_snapshot,
     fisher_window,
+    fisher_window_priors,
     inv_info,
     measurement_weights,
     peb_horizontal_m,
     peb_m,
     peb_vertical_m,
+    velocity_prior_info,
 )
 
 F = NDArray[np.float64]
@@ -343,3 +346,37 @@ def test_gnb_offset_is_a_covariance_fully_correlated_across_instances(kind: str)
     c_floor = crlb_snapshot(a, p[:1], big[None, :] * 1.0, full[:, -1], kind="toa")
     assert peb_m(c_off)[0] >= peb_m(c_floor)[0] * (1 - 1e-9)
     assert peb_m(c_off)[0] < peb_m(c_snap)[0]
+
+
+@pytest.mark.parametrize("kind", ["toa", "rstd"])
+def test_window_bounds_of_several_priors_are_one_call_each(kind: str) -> None:
+    """crlb_window_priors shares the per-instance information and the RTD loss between the
+    priors: each result must be crlb_window with that prior exactly, the prior must enter the
+    velocity block alone, and the results must not share memory (no in-place reuse)."""
+    rng = np.random.default_rng(1719)
+    a = layout(rng)
+    b, k = 30, 6
+    p = uav(rng, b)
+    v = rng.uniform(-25, 25, (b, 3))
+    t = np.tile(-0.02 * np.arange(k)[::-1], (b, 1))
+    var = rng.uniform(0.2, 5.0, (b, k, 8))
+    valid = rng.uniform(size=(b, k, 8)) > 0.25
+    valid[:, :, 2] = True
+    bias = rng.uniform(0.0, 2.0, 8)
+    priors = [None, (30.0, 3.0), (5.0, 1.0)]
+    kw = {"kind": kind, "ref": np.full(b, 2), "gnb_bias_var_m2": bias}
+    got = crlb_window_priors(a, p, v, t, var, valid, velocity_prior_sigmas_mps=priors, **kw)
+    infos = fisher_window_priors(a, p, v, t, var, valid, velocity_prior_sigmas_mps=priors, **kw)
+    assert len(got) == len(infos) == 3
+    for prior, c, j in zip(priors, got, infos, strict=True):
+        want = crlb_window(a, p, v, t, var, valid, velocity_prior_sigma_mps=prior, **kw)
+        assert np.array_equal(c, want, equal_nan=True)
+        assert np.array_equal(
+            j, fisher_window(a, p, v, t, var, valid, velocity_prior_sigma_mps=prior, **kw)
+        )
+        extra = np.zeros((6, 6))
+        extra[3:, 3:] = velocity_prior_info(prior)
+        np.testing.assert_allclose(
+            j - infos[0], np.broadcast_to(extra, j.shape), rtol=1e-12, atol=1e-9
+        )
+    assert not np.shares_memory(infos[0], infos[1])

@@ -33,7 +33,8 @@ Design (``docs/results.md`` documents it for users)
   window (``ci_unit="window"``) or a whole deployment (``"deployment"``, a cluster bootstrap
   that accounts for the correlation of windows of one flight).
 * **Bounds**: per window, from :func:`tdoa_cli.estimation.pipeline.position_bounds` (the one
-  bound function ``denoise`` uses too: true position, chord velocity of the true track over the
+  bound function ``denoise`` uses too; here for both priors in one call,
+  ``position_bounds_priors``: true position, chord velocity of the true track over the
   valid instances, the variances in force and the RTD residuals): the snapshot PEB (latest
   instance only), the window PEB of an unbiased estimator of position plus constant velocity
   over the ``k`` instances, and the Bayesian bound with a velocity prior (averaged over that
@@ -87,7 +88,7 @@ from tdoa_cli.estimation.pipeline import (
     PipelineConfig,
     Prepared,
     make_chain,
-    position_bounds,
+    position_bounds_priors,
     prepare,
     run_chain,
     run_snapshot_chains_of,
@@ -1167,8 +1168,9 @@ def _batch_errors(
             pc.z_max_m,
         )
         z = batch.truth_pos_m[:, -1, 2]
-        pb = position_bounds(batch, dep, prep)
-        pp = position_bounds(batch, dep, prep, velocity_prior_sigma_mps=cfg.bound_prior_sigma_mps)
+        pb, pp = position_bounds_priors(
+            batch, dep, prep, velocity_prior_sigmas_mps=(None, cfg.bound_prior_sigma_mps)
+        )
         # the bounds are local (the height constraint cannot bind) only where the truth is more
         # than LOCAL_BOUND_SIGMAS vertical snapshot-bound sigmas from both height limits; the
         # window bounds are smaller, so they are local there too, and the set is the same for

@@ -50,6 +50,8 @@ diagonal and NaN elsewhere, never an exception.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -351,12 +353,25 @@ def window_info_from_instances(q: FloatArray, t_s: FloatArray, prior: FloatArray
     From per-instance ``Q_k`` ``[B, K, 3, 3]``, instance times ``t_s`` ``[B, K]`` and the velocity
     prior ``[3, 3]``.
     """
+    return _window_info_with_prior(_window_info_sums(q, t_s), prior)
+
+
+def _window_info_sums(q: FloatArray, t_s: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Return ``sum_k Q_k``, ``sum_k t_k Q_k`` and ``sum_k t_k^2 Q_k``, each ``[B, 3, 3]``."""
     t = t_s[..., None, None]
-    j = np.empty((q.shape[0], 6, 6))
-    j[:, :3, :3] = q.sum(axis=1)
-    j[:, :3, 3:] = (t * q).sum(axis=1)
+    return q.sum(axis=1), (t * q).sum(axis=1), (t * t * q).sum(axis=1)
+
+
+def _window_info_with_prior(
+    sums: tuple[FloatArray, FloatArray, FloatArray], prior: FloatArray
+) -> FloatArray:
+    """Assemble the ``[B, 6, 6]`` information from :func:`_window_info_sums` and a prior."""
+    s0, s1, s2 = sums
+    j = np.empty((s0.shape[0], 6, 6))
+    j[:, :3, :3] = s0
+    j[:, :3, 3:] = s1
     j[:, 3:, :3] = j[:, :3, 3:].transpose(0, 2, 1)
-    j[:, 3:, 3:] = (t * t * q).sum(axis=1) + prior
+    j[:, 3:, 3:] = s2 + prior
     return j
 
 
@@ -382,6 +397,41 @@ def fisher_window(
     non-finite time drop out. See the module docstring for the model; ``gnb_bias_var_m2`` as in
     :func:`fisher_snapshot` (one offset per gNB for the whole window).
     """
+    return fisher_window_priors(
+        anchors_m,
+        pos_latest_m,
+        vel_mps,
+        t_s,
+        var_m2,
+        valid,
+        kind=kind,
+        ref=ref,
+        velocity_prior_sigmas_mps=(velocity_prior_sigma_mps,),
+        anchors_b_m=anchors_b_m,
+        gnb_bias_var_m2=gnb_bias_var_m2,
+    )[0]
+
+
+def fisher_window_priors(
+    anchors_m: ArrayLike,
+    pos_latest_m: ArrayLike,
+    vel_mps: ArrayLike,
+    t_s: ArrayLike,
+    var_m2: ArrayLike,
+    valid: ArrayLike,
+    *,
+    kind: str,
+    velocity_prior_sigmas_mps: Sequence[tuple[float, float] | None],
+    ref: ArrayLike | None = None,
+    anchors_b_m: ArrayLike | None = None,
+    gnb_bias_var_m2: ArrayLike | None = None,
+) -> list[FloatArray]:
+    """Return :func:`fisher_window` once per velocity prior of ``velocity_prior_sigmas_mps``.
+
+    The prior enters the velocity block alone, so the per-instance information and the RTD
+    residuals' loss are computed once and the prior added to each copy: every matrix is the
+    one :func:`fisher_window` gives with that prior, to the bit.
+    """
     w = measurement_weights(var_m2, valid, kind=kind, ref=ref)
     if w.ndim != 3:
         raise ConfigError(f"var_m2 and valid must have shape [B, K, N], got {w.shape}")
@@ -391,17 +441,23 @@ def fisher_window(
     t = np.asarray(t_s, dtype=np.float64)
     if t.shape != (b, k):
         raise ConfigError(f"t_s must have shape ({b}, {k}), got {t.shape}")
+    infos = [velocity_prior_info(p) for p in velocity_prior_sigmas_mps]  # fail before any work
     w = np.where(np.isfinite(t)[..., None], w, 0.0)
     t = np.where(np.isfinite(t), t, 0.0)
     p = np.asarray(pos_latest_m, dtype=np.float64).reshape(b, 3)
     v = np.asarray(vel_mps, dtype=np.float64).reshape(b, 3)
     pos_k = p[:, None, :] + v[:, None, :] * t[..., None]
     q = instance_info(a, pos_k, w, bias=kind == "rstd", anchors_b_m=ab)
-    j = window_info_from_instances(q, t, velocity_prior_info(velocity_prior_sigma_mps))
+    loss = None
     if gnb_bias_var_m2 is not None:
         s2 = _check_bias_var(gnb_bias_var_m2, n)
-        j = j - gnb_bias_info_loss(a, pos_k, w, t, s2, bias=kind == "rstd")
-    return j
+        loss = gnb_bias_info_loss(a, pos_k, w, t, s2, bias=kind == "rstd")
+    sums = _window_info_sums(q, t)
+    out = []
+    for prior in infos:
+        j = _window_info_with_prior(sums, prior)
+        out.append(j if loss is None else j - loss)
+    return out
 
 
 def inv_info(j: ArrayLike) -> FloatArray:
@@ -516,6 +572,39 @@ def crlb_window(
             gnb_bias_var_m2=gnb_bias_var_m2,
         )
     )
+
+
+def crlb_window_priors(
+    anchors_m: ArrayLike,
+    pos_latest_m: ArrayLike,
+    vel_mps: ArrayLike,
+    t_s: ArrayLike,
+    var_m2: ArrayLike,
+    valid: ArrayLike,
+    *,
+    kind: str,
+    velocity_prior_sigmas_mps: Sequence[tuple[float, float] | None],
+    ref: ArrayLike | None = None,
+    anchors_b_m: ArrayLike | None = None,
+    gnb_bias_var_m2: ArrayLike | None = None,
+) -> list[FloatArray]:
+    """Return :func:`crlb_window` once per velocity prior (:func:`fisher_window_priors`)."""
+    return [
+        inv_info(j)
+        for j in fisher_window_priors(
+            anchors_m,
+            pos_latest_m,
+            vel_mps,
+            t_s,
+            var_m2,
+            valid,
+            kind=kind,
+            ref=ref,
+            velocity_prior_sigmas_mps=velocity_prior_sigmas_mps,
+            anchors_b_m=anchors_b_m,
+            gnb_bias_var_m2=gnb_bias_var_m2,
+        )
+    ]
 
 
 def peb_m(cov: ArrayLike) -> FloatArray:

@@ -1263,6 +1263,26 @@ def position_bounds(
     instances (:func:`chord_velocity_mps`) where the batch has truth, else at
     ``fallback_position_m`` (e.g. the baseline fix) with zero velocity; NaN where neither exists.
     """
+    return position_bounds_priors(
+        batch, dep, prep, fallback_position_m, velocity_prior_sigmas_mps=(velocity_prior_sigma_mps,)
+    )[0]
+
+
+def position_bounds_priors(
+    batch: WindowBatch,
+    dep: Deployment,
+    prep: Prepared,
+    fallback_position_m: NDArray[np.float64] | None = None,
+    *,
+    velocity_prior_sigmas_mps: Sequence[tuple[float, float] | None],
+) -> list[PositionBounds]:
+    """Return :func:`position_bounds` once per velocity prior of ``velocity_prior_sigmas_mps``.
+
+    The snapshot bound does not depend on the prior and is computed once (the same array in
+    every result); the window bounds share their per-instance information
+    (:func:`tdoa_cli.estimation.bounds.crlb_window_priors`). Each result is the one
+    :func:`position_bounds` gives with that prior, to the bit.
+    """
     b = len(batch)
     if batch.truth_pos_m is not None:
         pos = batch.truth_pos_m[:, -1, :]
@@ -1271,7 +1291,10 @@ def position_bounds(
         pos = fallback_position_m
         vel = np.zeros((b, 3))
     else:
-        return PositionBounds(np.full((b, 3, 3), np.nan), np.full((b, 6, 6), np.nan))
+        return [
+            PositionBounds(np.full((b, 3, 3), np.nan), np.full((b, 6, 6), np.nan))
+            for _ in velocity_prior_sigmas_mps
+        ]
     have = np.asarray(np.isfinite(pos).all(axis=1))
     pos = np.where(have[:, None], pos, 0.0)
     anchors, extra = column_anchors(batch, dep)
@@ -1293,7 +1316,7 @@ def position_bounds(
         ref=batch.ref,
         **extra_b,
     )
-    win = bounds.crlb_window(
+    wins = bounds.crlb_window_priors(
         anchors,
         pos,
         vel,
@@ -1302,9 +1325,8 @@ def position_bounds(
         prep.valid,
         kind=batch.kind,
         ref=batch.ref,
-        velocity_prior_sigma_mps=velocity_prior_sigma_mps,
+        velocity_prior_sigmas_mps=velocity_prior_sigmas_mps,
         **extra_b,
     )
     snap = np.where(have[:, None, None], snap, np.nan)
-    win = np.where(have[:, None, None], win, np.nan)
-    return PositionBounds(snap, win)
+    return [PositionBounds(snap, np.where(have[:, None, None], win, np.nan)) for win in wins]
