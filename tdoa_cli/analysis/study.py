@@ -1343,7 +1343,10 @@ def _pool_results(
         finished = True
     finally:
         if finished:
-            pool.shutdown(wait=True)
+            # every result is in: the workers are told to exit, and the parent aggregates while
+            # they tear their interpreters down (0.1-0.4 s of wall time otherwise spent waiting);
+            # the pool's manager thread joins them, and the interpreter joins it at exit
+            pool.shutdown(wait=False)
         else:
             _end_pool(pool)
 
