@@ -385,3 +385,21 @@ def test_positive_pivots_is_the_smallest_eigenvalue_test() -> None:
     )
     assert len(h) >= lsq.PIVOT_TEST_MIN_BATCH > 8
     assert np.array_equal(big, small)
+
+
+def test_einsum_sums_are_the_product_sums_bit_for_bit() -> None:
+    """lsq's _dot0, _dot1 and _dot01 replace ``(a * b).sum(axis)`` in the solvers' hot loop:
+    they must give the same bits for every batch size, one window (where numpy's own sum
+    runs over a contiguous axis in another order) included."""
+    from tdoa_cli.estimation import lsq
+
+    rng = np.random.default_rng(1718)
+    for k in (1, 2, 7, 15):
+        for n in (1, 3, 8, 16):
+            for b in (1, 2, 3, 64, 65, 500):
+                a = rng.normal(size=(k, n, b)) * rng.uniform(0.1, 1e3)
+                c = rng.normal(size=(k, n, b))
+                assert np.array_equal(lsq._dot1(a, c), (a * c).sum(axis=1)), (k, n, b)
+                assert np.array_equal(lsq._dot01(a, c), (a * c).sum(axis=(0, 1))), (k, n, b)
+                m2, c2 = a.reshape(k * n, b), c.reshape(k * n, b)
+                assert np.array_equal(lsq._dot0(m2, c2), (m2 * c2).sum(axis=0)), (k, n, b)

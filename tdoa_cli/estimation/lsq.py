@@ -204,8 +204,40 @@ def _geometry(
 def data_cost(x: FloatArray, prob: Problem) -> tuple[FloatArray, FloatArray]:
     """Bias-eliminated weighted residual cost ``chi^2`` ``[B]`` and the total weight ``[B]``."""
     r, _, _ = _geometry(x, prob)
-    c = (prob.w * r * r).sum(axis=(0, 1))
+    c = _dot01(prob.w * r, r)
     return np.asarray(c, dtype=np.float64), np.asarray(prob.w.sum(axis=(0, 1)))
+
+
+def _dot1(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Return ``(a * b).sum(axis=1)`` of ``[K, N, B]`` arrays, ``[K, B]``, without the product array.
+
+    For two or more windows :func:`numpy.einsum` multiplies and adds in the same order as the
+    product followed by the sum over the gNB axis (the terms added one gNB after the other,
+    the windows' axis being the contiguous one), so the values are the same to the bit
+    (tested), at about half the time for the full batches (no ``[K, N, B]`` temporary;
+    ``docs/benchmarks.md``, fourth round). One window is summed as before: there numpy's
+    own sum runs over a contiguous axis in another order.
+    """
+    if a.shape[-1] < 2:
+        return np.asarray((a * b).sum(axis=1), dtype=np.float64)
+    out: FloatArray = np.einsum("knb,knb->kb", a, b)
+    return out
+
+
+def _dot0(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Return ``(a * b).sum(axis=0)`` of ``[M, B]`` arrays, ``[B]`` (as :func:`_dot1`)."""
+    if a.shape[-1] < 2:
+        return np.asarray((a * b).sum(axis=0), dtype=np.float64)
+    out: FloatArray = np.einsum("kb,kb->b", a, b)
+    return out
+
+
+def _dot01(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Return ``(a * b).sum(axis=(0, 1))`` of ``[K, N, B]`` arrays, ``[B]`` (as :func:`_dot1`)."""
+    if a.shape[-1] < 2:
+        return np.asarray((a * b).sum(axis=(0, 1)), dtype=np.float64)
+    out: FloatArray = np.einsum("knb,knb->b", a, b)
+    return out
 
 
 def _assemble(
@@ -221,7 +253,7 @@ def _assemble(
         qk = qe[(i, j)]
         blocks = [(0, 0, qk.sum(axis=0))]
         if s == 6:
-            blocks += [(0, 3, (t * qk).sum(axis=0)), (3, 3, (t * t * qk).sum(axis=0))]
+            blocks += [(0, 3, _dot0(t, qk)), (3, 3, _dot0(t * t, qk))]
         for oi, oj, val in blocks:
             out[:, oi + i, oj + j] = val
             out[:, oj + j, oi + i] = val
@@ -254,11 +286,11 @@ def evaluate(
     r, u, d = _geometry(x, prob)
     w = prob.w
     wr = w * r
-    cost = (wr * r).sum(axis=(0, 1))
+    cost = _dot01(wr, r)
     wu = [w * ui for ui in u]
     # sum w (u - ubar) r = sum w u r because r is centred.
-    gk = [(wr * ui).sum(axis=1) for ui in u]  # 3 x [K, B]
-    qe = {(i, j): (wu[i] * u[j]).sum(axis=1) for i, j in _PAIRS}
+    gk = [_dot1(wr, ui) for ui in u]  # 3 x [K, B]
+    qe = {(i, j): _dot1(wu[i], u[j]) for i, j in _PAIRS}
     if prob.bias:
         sw = w.sum(axis=1)
         inv_sw = 1.0 / np.where(sw > 0, sw, 1.0)
@@ -272,14 +304,14 @@ def evaluate(
         cu = [c * ui for ui in u]  # c u_i u_j is (c u_i) u_j: the products shared by the pairs
         he = {}
         for i, j in _PAIRS:
-            cuu = (cu[i] * u[j]).sum(axis=1)
+            cuu = _dot1(cu[i], u[j])
             he[(i, j)] = qe[(i, j)] + cuu - sc if i == j else qe[(i, j)] + cuu
         a = _prefer_pd(_assemble(he, prob.t, s, prob.prior), a, prob.vfix)
     g = np.empty((x.shape[0], s))
     for i in range(3):
         g[:, i] = gk[i].sum(axis=0)
         if s == 6:
-            g[:, 3 + i] = (prob.t * gk[i]).sum(axis=0)
+            g[:, 3 + i] = _dot0(prob.t, gk[i])
     if s == 6:
         pv = prior_velocity(x[:, 3:], prob.prior)
         g[:, 3:] -= pv
@@ -306,8 +338,8 @@ def _assemble_stacked(q: FloatArray, t: FloatArray, s: int, prior: FloatArray) -
     out[:, _PI, _PJ] = s0
     out[:, _PJ, _PI] = s0
     if s == 6:
-        s1 = (t * q).sum(axis=1).T
-        s2 = (t * t * q).sum(axis=1).T
+        s1 = np.einsum("kb,pkb->pb", t, q).T
+        s2 = np.einsum("kb,pkb->pb", t * t, q).T
         out[:, _PI, 3 + _PJ] = s1
         out[:, 3 + _PJ, _PI] = s1
         out[:, _PJ, 3 + _PI] = s1
@@ -348,10 +380,10 @@ def _evaluate_stacked(
         sw1 = w.sum(axis=1, keepdims=True)
         r = r - (w * r).sum(axis=1, keepdims=True) / np.where(sw1 > 0, sw1, 1.0)
     wr = w * r
-    cost = (wr * r).sum(axis=(0, 1))
+    cost = np.einsum("knb,knb->b", wr, r)
     wu = w * u
-    gk = (wr * u).sum(axis=2)  # [3, K, B]
-    qe = (wu[_PI] * u[_PJ]).sum(axis=2)  # [6, K, B]
+    gk = np.einsum("knb,cknb->ckb", wr, u)  # [3, K, B]
+    qe = np.einsum("pknb,pknb->pkb", wu[_PI], u[_PJ])  # [6, K, B]
     if prob.bias:
         sw = w.sum(axis=1)
         inv_sw = 1.0 / np.where(sw > 0, sw, 1.0)
@@ -361,7 +393,7 @@ def _evaluate_stacked(
     if newton:
         c = wr / d_safe
         sc = c.sum(axis=1)
-        he = qe + ((c * u)[_PI] * u[_PJ]).sum(axis=2)
+        he = qe + np.einsum("pknb,pknb->pkb", (c * u)[_PI], u[_PJ])
         he[_PDIAG] -= sc
         a = _prefer_pd(_assemble_stacked(he, t, s, prob.prior), a, prob.vfix)
     g = np.empty((x.shape[0], s))
@@ -605,9 +637,9 @@ def _wls(cols: list[FloatArray], rhs: FloatArray, w: FloatArray) -> FloatArray:
     vec = np.empty((w.shape[1], p))
     for i in range(p):
         wc = w * cols[i]
-        vec[:, i] = (wc * rhs).sum(axis=0)
+        vec[:, i] = _dot0(wc, rhs)
         for j in range(i, p):
-            nmat[:, i, j] = nmat[:, j, i] = (wc * cols[j]).sum(axis=0)
+            nmat[:, i, j] = nmat[:, j, i] = _dot0(wc, cols[j])
     return _solve_lin(nmat, vec)
 
 

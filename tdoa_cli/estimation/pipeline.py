@@ -1316,17 +1316,24 @@ def position_bounds_priors(
         ref=batch.ref,
         **extra_b,
     )
-    wins = bounds.crlb_window_priors(
-        anchors,
-        pos,
-        vel,
-        prep.t_s,
-        prep.var_m2,
-        prep.valid,
-        kind=batch.kind,
-        ref=batch.ref,
-        velocity_prior_sigmas_mps=velocity_prior_sigmas_mps,
-        **extra_b,
-    )
+    args = (anchors, pos, vel, prep.t_s, prep.var_m2, prep.valid)
+    if len(velocity_prior_sigmas_mps) == 1:  # denoise: one prior
+        wins = [
+            bounds.crlb_window(
+                *args,
+                kind=batch.kind,
+                ref=batch.ref,
+                velocity_prior_sigma_mps=velocity_prior_sigmas_mps[0],
+                **extra_b,
+            )
+        ]
+    else:
+        wins = bounds.crlb_window_priors(
+            *args,
+            kind=batch.kind,
+            ref=batch.ref,
+            velocity_prior_sigmas_mps=velocity_prior_sigmas_mps,
+            **extra_b,
+        )
     snap = np.where(have[:, None, None], snap, np.nan)
     return [PositionBounds(snap, np.where(have[:, None, None], win, np.nan)) for win in wins]
