@@ -826,3 +826,42 @@ def test_latest_weights_are_the_impulse_responses_bit_for_bit(chain, chunk, monk
     ref_vals, ref_ok = latest(apply_chain(chain, y, var, valid, t))
     assert np.array_equal(ok, ref_ok)
     assert np.array_equal(vals, ref_vals, equal_nan=True)
+
+
+@pytest.mark.parametrize(
+    "chain",
+    [
+        [("es", {})],
+        [("des", {})],
+        [("savgol", {})],
+        [("savgol", {"order": 1, "window": 3})],
+        [("ages", {})],  # reads the variances: every window computed
+    ],
+)
+def test_latest_weights_per_distinct_window_are_those_of_every_window(chain, monkeypatch) -> None:
+    """Weights that do not read the variances are computed once per distinct (validity, times)
+    window and copied (as in a study, whose windows of one length share a few patterns): they
+    must equal, bit for bit, the weights computed for every window and K separate runs of the
+    public chain, with windows repeated out of order, masked leading instances, a window
+    without any measurement and times that differ in the last bit only."""
+    from tdoa_cli.estimation import filters
+
+    rng = np.random.default_rng(1720)
+    k, n = 9, 4
+    base_valid = rng.uniform(size=(5, k, n)) > 0.2
+    base_valid[1, :4, :] = False
+    base_valid[2] = False
+    base_t = np.cumsum(rng.uniform(0.01, 0.03, (5, k)), axis=1)
+    base_t = base_t - base_t[:, -1:]
+    pick = rng.integers(0, 5, 60)
+    valid = base_valid[pick]
+    t = base_t[pick].copy()
+    t[7, 0] = np.nextafter(t[7, 0], 0.0)  # a distinct window by one bit
+    var = rng.uniform(0.1, 2.0, (60, k, n))
+    got = filters.latest_weights(chain, var, valid, t)
+    with monkeypatch.context() as m:
+        m.setattr(filters, "DISTINCT_SHARE", 0.0)  # every window computed
+        every = filters.latest_weights(chain, var, valid, t)
+    assert np.array_equal(got, every, equal_nan=True)
+    want = _impulse_weights_one_run_each(chain, var, valid, t)
+    assert np.array_equal(got, want, equal_nan=True)

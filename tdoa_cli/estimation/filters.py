@@ -446,8 +446,13 @@ def latest_weights(
     # checked once for the whole batch; impulse values are finite, so ok is valid itself
     _, r, ok, t = _validate(np.zeros(np.shape(raw_ok)), var, raw_ok, t_s, need_var=need_var)
     if len(chain) == 1 and chain[0][0] in _IMPULSE_RESPONSES:
+        name, params = chain[0][0], all_params[0]
         try:
-            return _direct_latest_weights(chain[0][0], all_params[0], r, ok, t)
+            if not need_var:
+                return _per_distinct_window(
+                    lambda rr, oo, tt: _direct_latest_weights(name, params, rr, oo, tt), r, ok, t
+                )
+            return _direct_latest_weights(name, params, r, ok, t)
         except np.linalg.LinAlgError:  # a singular fit: the impulse rows, as below
             pass
     b, kk, n = ok.shape
@@ -470,6 +475,44 @@ def latest_weights(
         sel = last_row[lo : lo + per]
         has[bi[sel]] = got[sel]
     return np.where(has[:, None, :], np.where(ok, w, 0.0), np.nan)
+
+
+#: :func:`_per_distinct_window` computes per distinct window only when at most this share of
+#: the windows is distinct (else the search for them costs more than it saves).
+DISTINCT_SHARE = 0.5
+
+
+def _per_distinct_window(
+    fn: Callable[[FloatArray, BoolArray, FloatArray], FloatArray],
+    r: FloatArray,
+    ok: BoolArray,
+    t: FloatArray,
+) -> FloatArray:
+    """Return ``fn(r, ok, t)`` ``[B, ...]`` for a function of the validity and times alone.
+
+    Windows with the same validity ``ok`` and the same times ``t``, bit for bit, have the same
+    result: ``fn`` runs once per distinct window and the results are copied to the others (each
+    row of ``fn`` depends on its own window only, so the values are those of the whole batch,
+    to the bit). A study's windows of one length share a few patterns (every instance measured,
+    the same PRS periodicity), so the filters' weights that do not read the variances are
+    computed for a handful of windows instead of hundreds. ``r`` is passed through.
+    """
+    b = ok.shape[0]
+    if b < 4:
+        return fn(r, ok, t)
+    key = np.concatenate(
+        [
+            np.ascontiguousarray(ok).reshape(b, -1).view(np.uint8),
+            np.ascontiguousarray(t).view(np.uint8).reshape(b, -1),
+        ],
+        axis=1,
+    )
+    rows = key.view(np.dtype((np.void, key.shape[1]))).reshape(b)  # a row's bytes, compared whole
+    _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
+    if first.size > DISTINCT_SHARE * b:
+        return fn(r, ok, t)
+    out = fn(r[first], ok[first], t[first])
+    return np.asarray(out[inverse.reshape(-1)], dtype=np.float64)
 
 
 def _direct_latest_weights(
