@@ -865,3 +865,36 @@ def test_latest_weights_per_distinct_window_are_those_of_every_window(chain, mon
     assert np.array_equal(got, every, equal_nan=True)
     want = _impulse_weights_one_run_each(chain, var, valid, t)
     assert np.array_equal(got, want, equal_nan=True)
+
+
+@pytest.mark.parametrize(
+    "chain",
+    [
+        [("median", {})],
+        [("median", {"window": 3})],
+        [("es", {}), ("median", {"window": 4})],
+        [("median", {"window": 3}), ("es", {})],
+    ],
+)
+def test_latest_estimates_of_median_chains_are_the_full_run(chain) -> None:
+    """A last median stage computes the window ending at the latest instance only
+    (LATEST_ONLY_FILTERS): latest_estimates must equal the latest output of the full chain
+    exactly, with masked leading instances, a missing latest instance and empty windows."""
+    from tdoa_cli.estimation import filters
+
+    assert "median" in filters.LATEST_ONLY_FILTERS
+    rng = np.random.default_rng(1721)
+    b, k, n = 40, 9, 4
+    var = rng.uniform(0.1, 2.0, (b, k, n))
+    valid = rng.uniform(size=(b, k, n)) > 0.2
+    valid[:10, :5, :] = False
+    valid[10:14, -1, :] = False
+    valid[14:16] = False
+    t = np.cumsum(rng.uniform(0.01, 0.03, (b, k)), axis=1)
+    t = t - t[:, -1:]
+    y = rng.normal(50.0, 3.0, (b, k, n))
+    vals, ok = filters.latest_estimates(chain, y, var, valid, t)
+    ref_vals, ref_ok = latest(apply_chain(chain, y, var, valid, t))
+    assert np.array_equal(ok, ref_ok)
+    assert np.array_equal(vals, ref_vals, equal_nan=True)
+    assert ok.any() and not ok.all()

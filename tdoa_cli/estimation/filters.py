@@ -382,7 +382,7 @@ def _run_stages(
 
 #: Filters that can compute their latest output alone (keyword ``latest_only``): their estimate
 #: at one instance is not built on their estimates at earlier ones (a fit per window end).
-LATEST_ONLY_FILTERS: frozenset[str] = frozenset({"savgol", "wls-trend"})
+LATEST_ONLY_FILTERS: frozenset[str] = frozenset({"savgol", "wls-trend", "median"})
 #: Largest batch of impulse rows (``[rows, K, N]`` values) in one chain call of :func:`latest_weights`.
 IMPULSE_CHUNK_VALUES = 250_000
 
@@ -987,13 +987,22 @@ def _f_des(
 
 
 def _f_median(
-    y: FloatArray, r: FloatArray, ok: BoolArray, t: FloatArray, *, window: int
+    y: FloatArray,
+    r: FloatArray,
+    ok: BoolArray,
+    t: FloatArray,
+    *,
+    window: int,
+    latest_only: bool = False,
 ) -> FilterOutput:
-    """Median of the valid samples in the window (``np.nanmedian`` semantics, no zero padding)."""
+    """Median of the valid samples in the window (``np.nanmedian`` semantics, no zero padding).
+
+    ``latest_only``: the window ending at the last instance only (no estimate at the others).
+    """
     b, kk, n = y.shape
     out = np.full((b, kk, n), np.nan)
     has = np.zeros((b, kk, n), dtype=bool)
-    for k in range(kk):
+    for k in range(kk - 1 if latest_only else 0, kk):
         sl = slice(_window_start(k, window), k + 1)
         s = np.sort(np.where(ok[:, sl, :], y[:, sl, :], np.inf), axis=1)  # invalid last
         cnt = ok[:, sl, :].sum(axis=1)
