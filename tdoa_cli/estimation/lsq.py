@@ -331,23 +331,39 @@ _PJ = np.array([j for _, j in _PAIRS])
 _PDIAG = np.array([p for p, (i, j) in enumerate(_PAIRS) if i == j])
 
 
+def _pair_map(s: int) -> NDArray[np.intp]:
+    """Return, for each entry of an ``s x s`` step matrix in row order, its value's index.
+
+    Index into the values ``[position sums, cross sums, velocity sums]`` of the six pairs of
+    :data:`_PAIRS` (six each; ``s == 3``: the position sums only).
+    """
+    pair = {}
+    for p, (i, j) in enumerate(_PAIRS):
+        pair[(i, j)] = pair[(j, i)] = p
+    return np.array(
+        [6 * ((r >= 3) + (c >= 3)) + pair[(r % 3, c % 3)] for r in range(s) for c in range(s)],
+        dtype=np.intp,
+    )
+
+
+_MAP3 = _pair_map(3)
+_MAP6 = _pair_map(6)
+
+
 def _assemble_stacked(q: FloatArray, t: FloatArray, s: int, prior: FloatArray) -> FloatArray:
-    """:func:`_assemble` of the six entries stacked, ``q`` ``[6, K, B]`` in :data:`_PAIRS` order."""
-    out = np.empty((t.shape[1], s, s))
+    """:func:`_assemble` of the six entries stacked, ``q`` ``[6, K, B]`` in :data:`_PAIRS` order.
+
+    The sums go to their places in one gather (:func:`_pair_map`): the same values in the
+    same places as :func:`_assemble`, with fewer numpy calls.
+    """
     s0 = q.sum(axis=1).T
-    out[:, _PI, _PJ] = s0
-    out[:, _PJ, _PI] = s0
-    if s == 6:
-        s1 = np.einsum("kb,pkb->pb", t, q).T
-        s2 = np.einsum("kb,pkb->pb", t * t, q).T
-        out[:, _PI, 3 + _PJ] = s1
-        out[:, 3 + _PJ, _PI] = s1
-        out[:, _PJ, 3 + _PI] = s1
-        out[:, 3 + _PI, _PJ] = s1
-        out[:, 3 + _PI, 3 + _PJ] = s2
-        out[:, 3 + _PJ, 3 + _PI] = s2
-        out[:, 3:, 3:] += prior
-    return out
+    if s == 3:
+        return np.asarray(s0[:, _MAP3].reshape(-1, 3, 3), dtype=np.float64)
+    s1 = np.einsum("kb,pkb->pb", t, q).T
+    s2 = np.einsum("kb,pkb->pb", t * t, q).T
+    out = np.concatenate([s0, s1, s2], axis=1)[:, _MAP6].reshape(-1, 6, 6)
+    out[:, 3:, 3:] += prior
+    return np.asarray(out, dtype=np.float64)
 
 
 def _evaluate_stacked(
