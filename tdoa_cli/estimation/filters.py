@@ -382,7 +382,7 @@ def _run_stages(
 
 #: Filters that can compute their latest output alone (keyword ``latest_only``): their estimate
 #: at one instance is not built on their estimates at earlier ones (a fit per window end).
-LATEST_ONLY_FILTERS: frozenset[str] = frozenset({"savgol", "wls-trend"})
+LATEST_ONLY_FILTERS: frozenset[str] = frozenset({"savgol", "wls-trend", "median"})
 #: Largest batch of impulse rows (``[rows, K, N]`` values) in one chain call of :func:`latest_weights`.
 IMPULSE_CHUNK_VALUES = 250_000
 
@@ -446,8 +446,13 @@ def latest_weights(
     # checked once for the whole batch; impulse values are finite, so ok is valid itself
     _, r, ok, t = _validate(np.zeros(np.shape(raw_ok)), var, raw_ok, t_s, need_var=need_var)
     if len(chain) == 1 and chain[0][0] in _IMPULSE_RESPONSES:
+        name, params = chain[0][0], all_params[0]
         try:
-            return _direct_latest_weights(chain[0][0], all_params[0], r, ok, t)
+            if not need_var:
+                return _per_distinct_window(
+                    lambda rr, oo, tt: _direct_latest_weights(name, params, rr, oo, tt), r, ok, t
+                )
+            return _direct_latest_weights(name, params, r, ok, t)
         except np.linalg.LinAlgError:  # a singular fit: the impulse rows, as below
             pass
     b, kk, n = ok.shape
@@ -470,6 +475,44 @@ def latest_weights(
         sel = last_row[lo : lo + per]
         has[bi[sel]] = got[sel]
     return np.where(has[:, None, :], np.where(ok, w, 0.0), np.nan)
+
+
+#: :func:`_per_distinct_window` computes per distinct window only when at most this share of
+#: the windows is distinct (else the search for them costs more than it saves).
+DISTINCT_SHARE = 0.5
+
+
+def _per_distinct_window(
+    fn: Callable[[FloatArray, BoolArray, FloatArray], FloatArray],
+    r: FloatArray,
+    ok: BoolArray,
+    t: FloatArray,
+) -> FloatArray:
+    """Return ``fn(r, ok, t)`` ``[B, ...]`` for a function of the validity and times alone.
+
+    Windows with the same validity ``ok`` and the same times ``t``, bit for bit, have the same
+    result: ``fn`` runs once per distinct window and the results are copied to the others (each
+    row of ``fn`` depends on its own window only, so the values are those of the whole batch,
+    to the bit). A study's windows of one length share a few patterns (every instance measured,
+    the same PRS periodicity), so the filters' weights that do not read the variances are
+    computed for a handful of windows instead of hundreds. ``r`` is passed through.
+    """
+    b = ok.shape[0]
+    if b < 4:
+        return fn(r, ok, t)
+    key = np.concatenate(
+        [
+            np.ascontiguousarray(ok).reshape(b, -1).view(np.uint8),
+            np.ascontiguousarray(t).view(np.uint8).reshape(b, -1),
+        ],
+        axis=1,
+    )
+    rows = key.view(np.dtype((np.void, key.shape[1]))).reshape(b)  # a row's bytes, compared whole
+    _, first, inverse = np.unique(rows, return_index=True, return_inverse=True)
+    if first.size > DISTINCT_SHARE * b:
+        return fn(r, ok, t)
+    out = fn(r[first], ok[first], t[first])
+    return np.asarray(out[inverse.reshape(-1)], dtype=np.float64)
 
 
 def _direct_latest_weights(
@@ -607,6 +650,40 @@ def _kalman_response(
     return out, init[:, None, :] & np.isfinite(out)
 
 
+def _des_response(
+    r: FloatArray, ok: BoolArray, t: FloatArray, *, alpha: float, beta: float, output: str
+) -> tuple[FloatArray, BoolArray]:
+    """Latest ``des`` output of every unit impulse (see :func:`_f_des`).
+
+    Which instances start or update the recursion depends on the validity only: it runs once
+    per window, the level and trend once per impulse, with :func:`_f_des`'s operations in its
+    order (impulse ``j``'s level and trend are exactly zero before ``j``, so they are not
+    computed there).
+    """
+    b, kk, n = ok.shape
+    level = np.zeros((b, kk, n))
+    trend = np.zeros((b, kk, n))
+    init = np.zeros((b, n), dtype=bool)
+    for k in range(kk):
+        lv, tr = level[:, : k + 1, :], trend[:, : k + 1, :]
+        v = ok[:, k, :]
+        x = np.zeros((b, k + 1, n))
+        x[:, k, :] = np.where(v, 1.0, 0.0)
+        vb = v[:, None, :]
+        forecast = lv + tr
+        obs = np.where(vb, x, forecast)
+        new_level = alpha * obs + (1.0 - alpha) * forecast
+        new_trend = beta * (new_level - lv) + (1.0 - beta) * tr
+        start = (v & ~init)[:, None, :]
+        ib = init[:, None, :]
+        level[:, : k + 1, :] = np.where(start, x, np.where(ib, new_level, lv))
+        trend[:, : k + 1, :] = np.where(start, 0.0, np.where(ib, new_trend, tr))
+        init = init | v
+    est = level + trend if output == "level+trend" else level
+    out = np.where(init[:, None, :], est, np.nan)
+    return out, init[:, None, :] & np.isfinite(out)
+
+
 def _poly_latest_response(
     w: FloatArray, ok: BoolArray, t: FloatArray, *, order: int, window: int
 ) -> tuple[FloatArray, BoolArray]:
@@ -673,6 +750,7 @@ def _wls_trend_response(
 #: its validity)``, the same arithmetic as the filter's run on each impulse.
 _IMPULSE_RESPONSES: dict[str, Callable[..., tuple[FloatArray, BoolArray]]] = {
     "es": _es_response,
+    "des": _des_response,
     "ages": _ages_response,
     "kalman": _kalman_response,
     "savgol": _savgol_response,
@@ -909,13 +987,22 @@ def _f_des(
 
 
 def _f_median(
-    y: FloatArray, r: FloatArray, ok: BoolArray, t: FloatArray, *, window: int
+    y: FloatArray,
+    r: FloatArray,
+    ok: BoolArray,
+    t: FloatArray,
+    *,
+    window: int,
+    latest_only: bool = False,
 ) -> FilterOutput:
-    """Median of the valid samples in the window (``np.nanmedian`` semantics, no zero padding)."""
+    """Median of the valid samples in the window (``np.nanmedian`` semantics, no zero padding).
+
+    ``latest_only``: the window ending at the last instance only (no estimate at the others).
+    """
     b, kk, n = y.shape
     out = np.full((b, kk, n), np.nan)
     has = np.zeros((b, kk, n), dtype=bool)
-    for k in range(kk):
+    for k in range(kk - 1 if latest_only else 0, kk):
         sl = slice(_window_start(k, window), k + 1)
         s = np.sort(np.where(ok[:, sl, :], y[:, sl, :], np.inf), axis=1)  # invalid last
         cnt = ok[:, sl, :].sum(axis=1)
