@@ -428,3 +428,30 @@ def test_pair_log_round_trips_through_exported_tables(tmp_path: Path) -> None:
     assert r.exit_code == 0, r.stderr
     for name in ("measurements.csv", "deployment.csv", "truth.csv"):
         assert (tabs / name).read_bytes() == (tabs2 / name).read_bytes(), name
+
+
+@pytest.mark.parametrize("b", [1, 2, 3, 7])
+def test_grid_costs_are_data_cost_of_each_candidate(b: int) -> None:
+    """The grid's candidates scored together give each candidate's own ``data_cost``, to the bit."""
+    from tdoa_cli.estimation import lsq
+
+    rng = np.random.default_rng(20 + b)
+    pa, pb = np.array([i for i, _ in RING]), np.array([j for _, j in RING])
+    k = 4
+    y = rng.normal(0.0, 3.0, (b, k, pa.size))
+    w = np.where(rng.random((b, k, pa.size)) < 0.8, rng.uniform(0.5, 2.0, (b, k, pa.size)), 0.0)
+    prob = lsq.make_problem(
+        ANCHORS_M[pa], y, w, np.zeros((b, k)), bias=False, anchors_b_m=ANCHORS_M[pb]
+    )
+    points = rng.normal(0.0, 12.0, (605, b, 3))
+    got = lsq.grid_costs(points, prob)
+    want = np.stack([lsq.data_cost(points[g], prob)[0] for g in range(points.shape[0])])
+    assert got.shape == (605, b)
+    assert np.array_equal(got, want)
+    # in chunks (several calls) as in one
+    small = lsq.grid_costs.__globals__["_GRID_CHUNK_VALUES"]
+    try:
+        lsq.grid_costs.__globals__["_GRID_CHUNK_VALUES"] = k * pa.size * b * 7
+        assert np.array_equal(lsq.grid_costs(points, prob), want)
+    finally:
+        lsq.grid_costs.__globals__["_GRID_CHUNK_VALUES"] = small

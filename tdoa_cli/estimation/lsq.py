@@ -763,6 +763,44 @@ def closed_form_start(
 _GRID_XY = np.linspace(-1.25, 1.25, 11)
 _GRID_Z = (0.0, 0.25, 0.5, 1.0, 2.0)
 _GRID_REFINE = 4
+#: at most this many values ``[K, N]`` x windows per call when the grid's candidates are scored
+#: together (:func:`grid_costs`): about 8 MB per temporary
+_GRID_CHUNK_VALUES = 1 << 20
+
+
+def grid_costs(points: FloatArray, prob: Problem) -> FloatArray:
+    """Return :func:`data_cost` of every candidate ``points`` ``[G, B, 3]``, as ``[G, B]``.
+
+    The ``G`` candidates are scored in few calls, as one problem of ``G x B`` windows (in chunks
+    of :data:`_GRID_CHUNK_VALUES` values) instead of ``G`` calls on ``B`` windows: a pair fix
+    scores 605 grid points, and one call per point cost ~50 us of NumPy overhead each. The
+    values are those of ``data_cost(points[g], prob)`` to the bit (tested): the residuals are
+    elementwise, and each window's sum over instances and anchors is added in the order
+    ``data_cost`` uses for that many windows (for two or more windows one anchor after the other;
+    for one window NumPy's sum over the contiguous ``K x N`` block, reproduced here on a
+    contiguous copy). ``prob`` must have no bias and no time dependence (``x`` has 3 columns).
+    """
+    g, b, _ = points.shape
+    kn = prob.y.shape[0] * prob.y.shape[1]
+    out = np.empty((g, b))
+    per = max(1, _GRID_CHUNK_VALUES // max(1, kn * b))
+    for s in range(0, g, per):
+        x = points[s : s + per]
+        n = x.shape[0]
+        tiled = prob._replace(
+            y=np.tile(prob.y, (1, 1, n)),
+            w=np.tile(prob.w, (1, 1, n)),
+            t=np.tile(prob.t, (1, n)),
+            vfix=np.tile(prob.vfix, n),
+        )
+        if b >= 2:
+            c, _ = data_cost(x.reshape(n * b, 3), tiled)
+        else:
+            r, _, _ = _geometry(x.reshape(n, 3), tiled)
+            wrr = tiled.w * r * r  # [K, N, n]
+            c = np.ascontiguousarray(wrr.reshape(kn, n).T).sum(axis=1)
+        out[s : s + n] = np.asarray(c, dtype=np.float64).reshape(n, b)
+    return out
 
 
 def grid_start(prob: Problem, bounds: Bounds, *, sign: float = 1.0) -> FloatArray:
@@ -786,15 +824,11 @@ def grid_start(prob: Problem, bounds: Bounds, *, sign: float = 1.0) -> FloatArra
     b = prob.y.shape[2]
     gx, gy, gz = np.meshgrid(_GRID_XY, _GRID_XY, np.asarray(_GRID_Z), indexing="ij")
     cands = centre + scale * np.stack([gx.ravel(), gy.ravel(), sign * gz.ravel()], axis=1)
-    costs = np.empty((cands.shape[0], b))
-    points = np.empty((cands.shape[0], b, 3))
+    points = np.repeat(cands[:, None, :], b, axis=1)  # [G, B, 3]
+    points[:, :, 2] = bounds.clip(points[:, :, 2])
     stat = prob._replace(t=np.zeros_like(prob.t), prior=np.zeros((3, 3)))
     with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        for g, cand in enumerate(cands):
-            x = np.tile(cand, (b, 1))
-            x[:, 2] = bounds.clip(x[:, 2])
-            points[g] = x
-            costs[g], _ = data_cost(x, stat)
+        costs = grid_costs(points, stat)
         costs = np.where(np.isfinite(costs), costs, np.inf)
         order = np.argsort(costs, axis=0, kind="stable")[:_GRID_REFINE]  # [R, B]
         best = np.full(b, np.inf)
