@@ -403,3 +403,10 @@ def test_einsum_sums_are_the_product_sums_bit_for_bit() -> None:
                 assert np.array_equal(lsq._dot01(a, c), (a * c).sum(axis=(0, 1))), (k, n, b)
                 m2, c2 = a.reshape(k * n, b), c.reshape(k * n, b)
                 assert np.array_equal(lsq._dot0(m2, c2), (m2 * c2).sum(axis=0)), (k, n, b)
+                # window-major views (a [B, K] array transposed, as a solver's ``t`` can be)
+                mt, ct = np.ascontiguousarray(m2.T).T, np.ascontiguousarray(c2.T).T
+                assert np.array_equal(lsq._dot0(mt, c2), (mt * c2).sum(axis=0)), (k, n, b)
+                assert np.array_equal(lsq._dot0(mt, ct), (mt * ct).sum(axis=0)), (k, n, b)
+                at = np.ascontiguousarray(a.transpose(2, 0, 1)).transpose(1, 2, 0)
+                assert np.array_equal(lsq._dot1(at, c), (at * c).sum(axis=1)), (k, n, b)
+                assert np.array_equal(lsq._dot01(at, c), (at * c).sum(axis=(0, 1))), (k, n, b)

@@ -215,10 +215,12 @@ def _dot1(a: FloatArray, b: FloatArray) -> FloatArray:
     product followed by the sum over the gNB axis (the terms added one gNB after the other,
     the windows' axis being the contiguous one), so the values are the same to the bit
     (tested), at about half the time for the full batches (no ``[K, N, B]`` temporary;
-    ``docs/benchmarks.md``, fourth round). One window is summed as before: there numpy's
-    own sum runs over a contiguous axis in another order.
+    ``docs/benchmarks.md``, fourth round). One window, or an input that is not C-contiguous
+    (a transposed view such as a window-major ``t``), is summed as before: there NumPy's own
+    sum runs over a contiguous axis, pairwise, and einsum's order differs (measured: RSTD
+    fixes moved by 2e-11 relative).
     """
-    if a.shape[-1] < 2:
+    if a.shape[-1] < 2 or not (a.flags.c_contiguous and b.flags.c_contiguous):
         return np.asarray((a * b).sum(axis=1), dtype=np.float64)
     out: FloatArray = np.einsum("knb,knb->kb", a, b)
     return out
@@ -226,7 +228,7 @@ def _dot1(a: FloatArray, b: FloatArray) -> FloatArray:
 
 def _dot0(a: FloatArray, b: FloatArray) -> FloatArray:
     """Return ``(a * b).sum(axis=0)`` of ``[M, B]`` arrays, ``[B]`` (as :func:`_dot1`)."""
-    if a.shape[-1] < 2:
+    if a.shape[-1] < 2 or not (a.flags.c_contiguous and b.flags.c_contiguous):
         return np.asarray((a * b).sum(axis=0), dtype=np.float64)
     out: FloatArray = np.einsum("kb,kb->b", a, b)
     return out
@@ -234,7 +236,7 @@ def _dot0(a: FloatArray, b: FloatArray) -> FloatArray:
 
 def _dot01(a: FloatArray, b: FloatArray) -> FloatArray:
     """Return ``(a * b).sum(axis=(0, 1))`` of ``[K, N, B]`` arrays, ``[B]`` (as :func:`_dot1`)."""
-    if a.shape[-1] < 2:
+    if a.shape[-1] < 2 or not (a.flags.c_contiguous and b.flags.c_contiguous):
         return np.asarray((a * b).sum(axis=(0, 1)), dtype=np.float64)
     out: FloatArray = np.einsum("knb,knb->b", a, b)
     return out
