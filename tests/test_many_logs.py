@@ -1,9 +1,9 @@
 """Many-logs mode of ``denoise`` and ``report``: several files in one command, locally or one
 task per file on a Dask cluster (the ``dask`` extra).
 
-The cluster tests start a local cluster of worker processes (``LocalCluster``, HTTP on a free port) and
-check that the outputs are the bytes of the local run with 1 and with 3 workers; skipped when
-dask is not installed. The cluster is ready before the first task is sent (``Client`` waits for
+The cluster tests start tdoa's local cluster of worker processes (``dask_client``: ``LocalCluster``,
+HTTP on a free port), one per size for the whole module, and check that the outputs are the bytes
+of the local run with 1 and with 3 workers; skipped when dask is not installed. The cluster is ready before the first task is sent (``Client`` waits for
 the workers), so nothing races with time.
 """
 
@@ -67,16 +67,21 @@ def test_many_logs_locally_are_the_single_runs(inputs, local_outputs, tmp_path):
 
 @pytest.fixture(scope="module", params=[1, 3], ids=["1-worker", "3-workers"])
 def cluster(request: pytest.FixtureRequest) -> Any:
-    distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(
-        n_workers=request.param,
-        threads_per_worker=1,
-        processes=True,
-        dashboard_address="127.0.0.1:0",
-    ) as cl:
-        with distributed.Client(cl) as client:
+    """tdoa's own local cluster (``dask_client(None, n)``) of 1 and of 3 worker processes.
+
+    One cluster per size serves every test of this module that does not stop it: the
+    ``--scheduler`` tests send it their tasks through its address, and the check of the workers'
+    environment runs on it.
+    """
+    pytest.importorskip("distributed")
+    from tdoa_cli.analysis.cluster import dask_client
+
+    with pytest.MonkeyPatch.context() as mp:
+        # a value exported here would reach the workers by inheritance, not from Dask's nanny
+        mp.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
+        with dask_client(None, request.param) as client:
             client.wait_for_workers(request.param)
-        yield cl
+            yield client
 
 
 @pytest.mark.slow
@@ -84,7 +89,7 @@ def test_denoise_on_a_dask_cluster_writes_the_bytes_of_the_local_run(
     cluster, inputs, local_outputs, tmp_path
 ):
     jobs = _jobs(inputs, tmp_path)
-    results = list(dn.denoise_many(jobs, _opts(), scheduler=cluster.scheduler_address))
+    results = list(dn.denoise_many(jobs, _opts(), scheduler=cluster.scheduler.address))
     assert all(isinstance(r, dn.DenoiseResult) for r in results)
     assert [Path(t).read_bytes() for _, t in jobs] == local_outputs
 
@@ -97,7 +102,7 @@ def test_report_on_a_dask_cluster_is_the_local_table(cluster, inputs, local_outp
         files.append(str(tmp_path / src.name))
     args = ["-q", "report", *files, "--format", "json", "--bootstrap", "200"]
     local = CliRunner().invoke(main, args)
-    remote = CliRunner().invoke(main, [*args, "--scheduler", cluster.scheduler_address])
+    remote = CliRunner().invoke(main, [*args, "--scheduler", cluster.scheduler.address])
     assert local.exit_code == 0 and remote.exit_code == 0, remote.output
     assert remote.output == local.output
     assert len(json.loads(local.output)["rows"]) >= 2 * len(files)
@@ -203,15 +208,59 @@ def test_stdin_stays_local(inputs):
 
 
 @pytest.mark.slow
-def test_local_cluster_workers_do_not_trim_memory_at_every_free(monkeypatch):
+def test_local_cluster_workers_do_not_trim_memory_at_every_free(cluster):
     """Dask's MALLOC_TRIM_THRESHOLD_=65536 made every deployment 1.5x dearer: tdoa's local
-    cluster spawns its workers without it (the thread settings of Dask stay)."""
-    pytest.importorskip("distributed")
+    cluster spawns its workers without it (the thread settings of Dask stay). The module's
+    cluster is started with the variable unset here, so a value in a worker could only come
+    from Dask's nanny; every worker of the 1- and the 3-worker cluster is asked."""
     import os
+
+    envs = cluster.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_"))
+    assert len(envs) == len(cluster.scheduler_info()["workers"]) >= 1
+    assert list(envs.values()) == [None] * len(envs)
+
+
+@pytest.mark.slow
+def test_a_local_cluster_left_by_an_error_ends_its_busy_worker_at_once(monkeypatch, tmp_path):
+    """Leaving ``dask_client``'s local cluster by an exception (a signal that stops the command)
+    does not wait for the running task: the worker gets SIGTERM at once, removes its temporary
+    and exits 143, where Dask's graceful close would wait for the task (here: forever, a FIFO
+    nobody writes) and SIGKILL the worker after its timeout (exit -9)."""
+    distributed = pytest.importorskip("distributed")
+    import os
+    import signal
+    import time
 
     from tdoa_cli.analysis.cluster import dask_client
 
-    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
-    with dask_client(None, 1) as client:
-        (env,) = client.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_")).values()
-    assert env is None
+    made: list[Any] = []
+
+    class Recorded(distributed.LocalCluster):  # type: ignore[misc]
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            super().__init__(*args, **kwargs)
+            made.append(self)
+
+    monkeypatch.setattr("dask.distributed.LocalCluster", Recorded)
+    started = tmp_path / "started"
+    never = tmp_path / "never-written"
+    os.mkfifo(never)
+
+    def busy(folder: str, started: str, never: str) -> None:  # pickled by value (nested)
+        from tdoa_cli.io import textout
+
+        textout.create_temporary(folder, ".part")
+        open(started, "w").close()
+        with open(never):  # blocks: no writer ever opens the FIFO
+            pass
+
+    with pytest.raises(RuntimeError, match="the command stops"):
+        with dask_client(None, 1) as client:
+            fut = client.submit(busy, str(tmp_path), str(started), str(never), pure=False)
+            while not started.exists():  # synchronisation point: the task holds its temporary
+                assert not fut.done(), fut.exception()
+                time.sleep(0.01)  # polling only: the outcome does not depend on how long this takes
+            (nanny,) = made[0].workers.values()
+            worker = nanny.process.process
+            raise RuntimeError("the command stops")
+    assert worker.exitcode == 128 + signal.SIGTERM
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["never-written", "started"]

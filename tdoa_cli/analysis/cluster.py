@@ -138,6 +138,36 @@ def worker_environ() -> dict[str, Any]:
     return env
 
 
+def end_local_workers(cluster: Any) -> None:
+    """End the worker processes of the local ``cluster`` now, by SIGTERM, without restarts.
+
+    A command stopped by a signal (or left by an error) abandons its running tasks. Dask's
+    graceful close would let each worker finish the task it is running first (up to 4 s of a
+    whole file's ``denoise`` or a deployment, before the nanny kills it): CPU spent on results
+    nobody reads. Each nanny is first told that its worker is going away on purpose (so it
+    starts no new one); then each worker gets SIGTERM, on which the worker plugin removes its
+    temporaries and exits (:func:`_temporaries_plugin`; a worker that has not set the plugin up
+    yet has no task and ends by SIGTERM's default action). The cluster's close that follows
+    then only joins processes that have ended.
+    """
+    import os
+
+    nannies = list(getattr(cluster, "workers", {}).values())
+
+    async def _closing() -> None:
+        for nanny in nannies:
+            with contextlib.suppress(AttributeError):
+                nanny.close_gracefully(reason="tdoa-stopped")
+
+    with contextlib.suppress(Exception):
+        cluster.sync(_closing)
+    for nanny in nannies:
+        pid = getattr(nanny, "pid", None)
+        if isinstance(pid, int) and pid > 0:
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGTERM)
+
+
 @contextlib.contextmanager
 def dask_client(scheduler: str | None, workers: int | None) -> Iterator[Any]:
     """Yield a ``dask.distributed.Client`` of the cluster at ``scheduler`` or a local one.
@@ -203,6 +233,12 @@ def dask_client(scheduler: str | None, workers: int | None) -> Iterator[Any]:
                 )
             client = stack.enter_context(Client(cluster))
             client.register_plugin(_temporaries_plugin())
+            try:
+                yield client
+            except BaseException:
+                end_local_workers(cluster)
+                raise
+            return
         yield client
 
 
