@@ -213,15 +213,20 @@ def big_denoised(big: Path) -> Path:
 )
 @pytest.mark.parametrize("consumer", ["head -1", "closed at once"])
 def test_consumer_closing_the_pipe_early_is_quiet(
-    big_denoised: Path, args: list[str], consumer: str
+    big_denoised: Path, logs: dict[str, Path], args: list[str], consumer: str
 ) -> None:
+    """``export`` and ``denoise -o -`` read the 1500-window log: their output (1.4 and 4 MB) is
+    far larger than a pipe's buffer, so the close lands while they still write. ``report`` and
+    ``info`` print a few kB whatever the log's length (less than the buffer): they read the
+    small denoised log, as long a log would only make them compute longer before that write."""
     if args[0] not in main.list_commands(click.Context(main)):
         pytest.skip(f"no {args[0]} command")
+    log = big_denoised if args[0] in ("export", "denoise") else logs["toa-d"]
     argv = [
         sys.executable,
         "-m",
         "tdoa_cli",
-        *(str(big_denoised) if a == "{f}" else a for a in args),
+        *(str(log) if a == "{f}" else a for a in args),
     ]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     assert proc.stdout is not None and proc.stderr is not None
@@ -236,9 +241,10 @@ def test_consumer_closing_the_pipe_early_is_quiet(
     assert proc.returncode == 0, (proc.returncode, err)  # a broken pipe exits 0, quietly
 
 
-def test_report_head_through_a_real_shell_pipe(big_denoised: Path) -> None:
+def test_report_head_through_a_real_shell_pipe(logs: dict[str, Path]) -> None:
+    small = logs["toa-d"]  # report and info print less than a pipe's buffer, whatever the log
     p = subprocess.run(
-        f"{sys.executable} -m tdoa_cli report {big_denoised} --format csv | head -1",
+        f"{sys.executable} -m tdoa_cli report {small} --format csv | head -1",
         shell=True,
         capture_output=True,
         text=True,
@@ -247,7 +253,7 @@ def test_report_head_through_a_real_shell_pipe(big_denoised: Path) -> None:
     assert p.returncode == 0 and p.stderr == "", p.stderr  # the shell reports head's status
     assert p.stdout.startswith("file,scenario,chain_id")
     q = subprocess.run(
-        f"set -o pipefail; {sys.executable} -m tdoa_cli info {big_denoised} | head -1",
+        f"set -o pipefail; {sys.executable} -m tdoa_cli info {small} | head -1",
         shell=True,
         executable="/bin/bash",
         capture_output=True,
