@@ -1,10 +1,12 @@
 """Many-logs mode of ``denoise`` and ``report``: several files in one command, locally or one
 task per file on a Dask cluster (the ``dask`` extra).
 
-The cluster tests start tdoa's local cluster of worker processes (``dask_client``: ``LocalCluster``,
-HTTP on a free port), one per size for the whole module, and check that the outputs are the bytes
-of the local run with 1 and with 3 workers; skipped when dask is not installed. The cluster is ready before the first task is sent (``Client`` waits for
-the workers), so nothing races with time.
+The cluster tests start tdoa's local cluster of worker processes (``dask_client``:
+``LocalCluster``, HTTP on a free port), one per size for the whole module, and check that the
+outputs are the bytes of the local run with 1 and with 2 workers (three files: two run at once,
+and one of the two workers runs two files); skipped when dask is not installed. The cluster is
+ready before the first task is sent (``Client`` waits for the workers), so nothing races with
+time.
 """
 
 from __future__ import annotations
@@ -65,9 +67,9 @@ def test_many_logs_locally_are_the_single_runs(inputs, local_outputs, tmp_path):
     assert [Path(t).read_bytes() for _, t in jobs] == local_outputs
 
 
-@pytest.fixture(scope="module", params=[1, 3], ids=["1-worker", "3-workers"])
+@pytest.fixture(scope="module", params=[1, 2], ids=["1-worker", "2-workers"])
 def cluster(request: pytest.FixtureRequest) -> Any:
-    """tdoa's own local cluster (``dask_client(None, n)``) of 1 and of 3 worker processes.
+    """tdoa's own local cluster (``dask_client(None, n)``) of 1 and of 2 worker processes.
 
     One cluster per size serves every test of this module that does not stop it: the
     ``--scheduler`` tests send it their tasks through its address, and the check of the workers'
@@ -212,7 +214,7 @@ def test_local_cluster_workers_do_not_trim_memory_at_every_free(cluster):
     """Dask's MALLOC_TRIM_THRESHOLD_=65536 made every deployment 1.5x dearer: tdoa's local
     cluster spawns its workers without it (the thread settings of Dask stay). The module's
     cluster is started with the variable unset here, so a value in a worker could only come
-    from Dask's nanny; every worker of the 1- and the 3-worker cluster is asked."""
+    from Dask's nanny; every worker of the 1- and the 2-worker cluster is asked."""
     import os
 
     envs = cluster.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_"))
