@@ -35,9 +35,10 @@ def cli(*args: str) -> Any:
 # --------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def big(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A log that takes a couple of seconds to denoise."""
+    """A log whose ``export --format csv`` (476 kB) and ``denoise -o -`` (1.4 MB) outputs are
+    many times a pipe's 64 KiB buffer: a consumer that closes early does so mid-write."""
     p = tmp_path_factory.mktemp("big") / "big.mcap"
-    r = cli("simulate", "--windows", "1500", "-k", "5", "--seed", "5", "-o", str(p))
+    r = cli("simulate", "--windows", "500", "-k", "5", "--seed", "5", "-o", str(p))
     assert r.exit_code == 0, r.stderr
     return p
 
@@ -215,10 +216,10 @@ def big_denoised(big: Path) -> Path:
 def test_consumer_closing_the_pipe_early_is_quiet(
     big_denoised: Path, logs: dict[str, Path], args: list[str], consumer: str
 ) -> None:
-    """``export`` and ``denoise -o -`` read the 1500-window log: their output (1.4 and 4 MB) is
-    far larger than a pipe's buffer, so the close lands while they still write. ``report`` and
-    ``info`` print a few kB whatever the log's length (less than the buffer): they read the
-    small denoised log, as long a log would only make them compute longer before that write."""
+    """``export`` and ``denoise -o -`` read the 500-window log: their output (476 kB and 1.4 MB)
+    is far larger than a pipe's buffer, so the close lands while they still write. ``report``
+    and ``info`` print a few kB whatever the log's length (less than the buffer): they read the
+    small denoised log, as a long log would only make them compute longer before that write."""
     if args[0] not in main.list_commands(click.Context(main)):
         pytest.skip(f"no {args[0]} command")
     log = big_denoised if args[0] in ("export", "denoise") else logs["toa-d"]
