@@ -223,6 +223,20 @@ def test_local_cluster_workers_do_not_trim_memory_at_every_free(cluster):
 
 
 @pytest.mark.slow
+def test_local_cluster_workers_run_without_the_dashboard_samplers(cluster):
+    """No statistical profiler in the workers, the event-loop health check every second (not
+    every 20 ms), in every worker and the scheduler: ``LOCAL_CLUSTER_CONFIG`` reached them."""
+
+    def probe(dask_worker: Any) -> tuple[bool, float]:  # pickled by value (nested)
+        return "profile" in dask_worker.periodic_callbacks, dask_worker._tick_interval
+
+    got = cluster.run(probe)
+    assert len(got) == len(cluster.scheduler_info()["workers"]) >= 1
+    assert list(got.values()) == [(False, 1.0)] * len(got)
+    assert cluster.run_on_scheduler(lambda dask_scheduler: dask_scheduler._tick_interval) == 1.0
+
+
+@pytest.mark.slow
 def test_a_local_cluster_left_by_an_error_ends_its_busy_worker_at_once(monkeypatch, tmp_path):
     """Leaving ``dask_client``'s local cluster by an exception (a signal that stops the command)
     does not wait for the running task: the worker gets SIGTERM at once, removes its temporary

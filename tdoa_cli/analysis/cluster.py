@@ -116,6 +116,18 @@ def _temporaries_plugin() -> Any:
     return RemoveTemporaries()
 
 
+#: Dask settings of tdoa's local cluster (its scheduler, nannies and workers). Every Dask server
+#: checks its event loop's health every 20 ms and samples system metrics every 500 ms, and every
+#: worker samples its threads' stacks every 10 ms for the dashboard's profile: about 3 % of a core
+#: per process while idle, for a dashboard tdoa does not serve (measured on this machine, an idle
+#: cluster of 2 workers over 8 s: 0.26 CPU-s in the calling process and 0.2 per worker by default,
+#: 0.04 and 0.05 with these). Heartbeats, the memory monitor and the scheduling are untouched.
+LOCAL_CLUSTER_CONFIG: dict[str, Any] = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+}
+
 #: environment variables Dask's nanny sets in a worker it spawns that tdoa's local cluster drops
 DROPPED_WORKER_ENVIRON = ("MALLOC_TRIM_THRESHOLD_",)
 
@@ -217,7 +229,9 @@ def dask_client(scheduler: str | None, workers: int | None) -> Iterator[Any]:
             # end a worker silently by their default action.
             with (
                 spawn_with_signals_blocked({signal.SIGINT}),
-                dask.config.set({"distributed.nanny.pre-spawn-environ": worker_environ()}),
+                dask.config.set(
+                    {**LOCAL_CLUSTER_CONFIG, "distributed.nanny.pre-spawn-environ": worker_environ()}
+                ),
             ):
                 cluster = stack.enter_context(
                     LocalCluster(
