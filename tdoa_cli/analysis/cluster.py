@@ -150,6 +150,10 @@ def worker_environ() -> dict[str, Any]:
     return env
 
 
+#: how long :func:`end_local_workers` waits for the cluster's event loop to tell the nannies, s
+_NANNY_NOTICE_TIMEOUT_S = 5.0
+
+
 def end_local_workers(cluster: Any) -> None:
     """End the worker processes of the local ``cluster`` now, by SIGTERM, without restarts.
 
@@ -171,13 +175,36 @@ def end_local_workers(cluster: Any) -> None:
             with contextlib.suppress(AttributeError):
                 nanny.close_gracefully(reason="tdoa-stopped")
 
-    with contextlib.suppress(Exception):
-        cluster.sync(_closing)
+    with contextlib.suppress(Exception):  # a loop that does not answer: SIGTERM them anyway
+        cluster.sync(_closing, callback_timeout=_NANNY_NOTICE_TIMEOUT_S)
     for nanny in nannies:
         pid = getattr(nanny, "pid", None)
         if isinstance(pid, int) and pid > 0:
             with contextlib.suppress(OSError):
                 os.kill(pid, signal.SIGTERM)
+
+
+@contextlib.contextmanager
+def _dask_log_off() -> Iterator[None]:
+    """Keep Dask's log handlers (the ``distributed`` logger's stream handlers) off meanwhile.
+
+    ``LocalCluster(silence_logs=...)`` turns them off only until its own close ends; the
+    connections that ended workers leave behind can still be reported after that (a
+    "Batched Comm Closed" traceback on stderr, seen once in the signal tests after the workers
+    were ended by :func:`end_local_workers`). Kept off until the cluster and its event loop
+    are closed, then restored. Left by an exception (a signal that stops the command) the log
+    stays off: a cluster that the signal interrupted while it started is closed only when the
+    process exits (Dask's ``atexit`` hook), and its close must stay quiet too.
+    """
+    handlers = [
+        h for h in logging.getLogger("distributed").handlers if isinstance(h, logging.StreamHandler)
+    ]
+    old = [h.level for h in handlers]
+    for h in handlers:
+        h.setLevel(logging.CRITICAL)
+    yield
+    for h, level in zip(handlers, old, strict=True):
+        h.setLevel(level)
 
 
 @contextlib.contextmanager
@@ -224,6 +251,7 @@ def dask_client(scheduler: str | None, workers: int | None) -> Iterator[Any]:
                     option="scheduler",
                 )
         else:
+            stack.enter_context(_dask_log_off())  # left last: after the cluster's own close
             # Ctrl-C never reaches a worker (it would print a traceback each): the parent
             # handles it and shuts the cluster down. SIGTERM and SIGHUP stay unblocked: they
             # end a worker silently by their default action.
