@@ -272,8 +272,10 @@ def test_a_local_cluster_left_by_an_error_ends_its_busy_worker_at_once(monkeypat
     with pytest.raises(RuntimeError, match="the command stops"):
         with dask_client(None, 1) as client:
             fut = client.submit(busy, str(tmp_path), str(started), str(never), pure=False)
+            hang_guard = time.monotonic() + 120.0  # turns a hang into a failure, nothing more
             while not started.exists():  # synchronisation point: the task holds its temporary
                 assert not fut.done(), fut.exception()
+                assert time.monotonic() < hang_guard, "the task never started"
                 time.sleep(0.01)  # polling only: the outcome does not depend on how long this takes
             (nanny,) = made[0].workers.values()
             worker = nanny.process.process
