@@ -116,6 +116,18 @@ def _temporaries_plugin() -> Any:
     return RemoveTemporaries()
 
 
+#: Dask settings of tdoa's local cluster (its scheduler, nannies and workers). Every Dask server
+#: checks its event loop's health every 20 ms and samples system metrics every 500 ms, and every
+#: worker samples its threads' stacks every 10 ms for the dashboard's profile: about 3 % of a core
+#: per process while idle, for a dashboard tdoa does not serve (measured on this machine, an idle
+#: cluster of 2 workers over 8 s: 0.26 CPU-s in the calling process and 0.2 per worker by default,
+#: 0.04 and 0.05 with these). Heartbeats, the memory monitor and the scheduling are untouched.
+LOCAL_CLUSTER_CONFIG: dict[str, Any] = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "5s",
+}
+
 #: environment variables Dask's nanny sets in a worker it spawns that tdoa's local cluster drops
 DROPPED_WORKER_ENVIRON = ("MALLOC_TRIM_THRESHOLD_",)
 
@@ -136,6 +148,63 @@ def worker_environ() -> dict[str, Any]:
     for name in DROPPED_WORKER_ENVIRON:
         env.pop(name, None)
     return env
+
+
+#: how long :func:`end_local_workers` waits for the cluster's event loop to tell the nannies, s
+_NANNY_NOTICE_TIMEOUT_S = 5.0
+
+
+def end_local_workers(cluster: Any) -> None:
+    """End the worker processes of the local ``cluster`` now, by SIGTERM, without restarts.
+
+    A command stopped by a signal (or left by an error) abandons its running tasks. Dask's
+    graceful close would let each worker finish the task it is running first (up to 4 s of a
+    whole file's ``denoise`` or a deployment, before the nanny kills it): CPU spent on results
+    nobody reads. Each nanny is first told that its worker is going away on purpose (so it
+    starts no new one); then each worker gets SIGTERM, on which the worker plugin removes its
+    temporaries and exits (:func:`_temporaries_plugin`; a worker that has not set the plugin up
+    yet has no task and ends by SIGTERM's default action). The cluster's close that follows
+    then only joins processes that have ended.
+    """
+    import os
+
+    nannies = list(getattr(cluster, "workers", {}).values())
+
+    async def _closing() -> None:
+        for nanny in nannies:
+            with contextlib.suppress(AttributeError):
+                nanny.close_gracefully(reason="tdoa-stopped")
+
+    with contextlib.suppress(Exception):  # a loop that does not answer: SIGTERM them anyway
+        cluster.sync(_closing, callback_timeout=_NANNY_NOTICE_TIMEOUT_S)
+    for nanny in nannies:
+        pid = getattr(nanny, "pid", None)
+        if isinstance(pid, int) and pid > 0:
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGTERM)
+
+
+@contextlib.contextmanager
+def _dask_log_off() -> Iterator[None]:
+    """Keep Dask's log handlers (the ``distributed`` logger's stream handlers) off meanwhile.
+
+    ``LocalCluster(silence_logs=...)`` turns them off only until its own close ends; the
+    connections that ended workers leave behind can still be reported after that (a
+    "Batched Comm Closed" traceback on stderr, seen once in the signal tests after the workers
+    were ended by :func:`end_local_workers`). Kept off until the cluster and its event loop
+    are closed, then restored. Left by an exception (a signal that stops the command) the log
+    stays off: a cluster that the signal interrupted while it started is closed only when the
+    process exits (Dask's ``atexit`` hook), and its close must stay quiet too.
+    """
+    handlers = [
+        h for h in logging.getLogger("distributed").handlers if isinstance(h, logging.StreamHandler)
+    ]
+    old = [h.level for h in handlers]
+    for h in handlers:
+        h.setLevel(logging.CRITICAL)
+    yield
+    for h, level in zip(handlers, old, strict=True):
+        h.setLevel(level)
 
 
 @contextlib.contextmanager
@@ -182,12 +251,15 @@ def dask_client(scheduler: str | None, workers: int | None) -> Iterator[Any]:
                     option="scheduler",
                 )
         else:
+            stack.enter_context(_dask_log_off())  # left last: after the cluster's own close
             # Ctrl-C never reaches a worker (it would print a traceback each): the parent
             # handles it and shuts the cluster down. SIGTERM and SIGHUP stay unblocked: they
             # end a worker silently by their default action.
             with (
                 spawn_with_signals_blocked({signal.SIGINT}),
-                dask.config.set({"distributed.nanny.pre-spawn-environ": worker_environ()}),
+                dask.config.set(
+                    {**LOCAL_CLUSTER_CONFIG, "distributed.nanny.pre-spawn-environ": worker_environ()}
+                ),
             ):
                 cluster = stack.enter_context(
                     LocalCluster(
@@ -203,6 +275,12 @@ def dask_client(scheduler: str | None, workers: int | None) -> Iterator[Any]:
                 )
             client = stack.enter_context(Client(cluster))
             client.register_plugin(_temporaries_plugin())
+            try:
+                yield client
+            except BaseException:
+                end_local_workers(cluster)
+                raise
+            return
         yield client
 
 
