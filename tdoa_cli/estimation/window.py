@@ -351,7 +351,10 @@ def _solve_window(
     ]
     dof = (n_meas - n_unknown)[idx].astype(np.int64)
     x, iters, status, info = _fit(prob, starts, bounds, max_iter, tol_m, dof)
-    lost = ~prob.vfix & _velocity_lost(x[:, 3:], inv_info(info)[:, 3:, 3:], max_speed_mps)
+    # the inverse of each window's information, computed once (the velocity test reads its
+    # velocity block, the covariance its position block; refitted windows are inverted again)
+    inv = inv_info(info)
+    lost = ~prob.vfix & _velocity_lost(x[:, 3:], inv[:, 3:, 3:], max_speed_mps)
     lost &= status != STATUS_FAILED
     if lost.any():
         li = np.flatnonzero(lost)
@@ -361,11 +364,12 @@ def _solve_window(
         sl = [np.concatenate([x0[li, :3], np.zeros((li.size, 3))], axis=1) for x0 in starts]
         xl, il, stl, infl = _fit(pl, sl, bounds.take(li), max_iter, tol_m, dof[li])
         x[li], info[li], iters[li] = xl, infl, iters[li] + il
+        inv[li] = inv_info(infl)
         status[li] = np.where(stl == STATUS_FAILED, STATUS_FAILED, STATUS_VELOCITY_UNOBSERVABLE)
     chi2, sw = data_cost(x, prob)
     good = np.isfinite(x).all(axis=1) & np.isfinite(chi2) & (status != STATUS_FAILED)
     status = np.where(good, status, STATUS_FAILED)
-    cov = _position_covariance(info, prob.vfix)
+    cov = _position_covariance(inv, info, prob.vfix)
     vel = np.where((good & ~prob.vfix & ~lost)[:, None], x[:, 3:], np.nan)
     out.position_m[idx] = np.where(good[:, None], x[:, :3], np.nan)
     assert out.velocity_mps is not None
@@ -378,13 +382,13 @@ def _solve_window(
     return out
 
 
-def _position_covariance(info: FloatArray, vfix: BoolArray) -> FloatArray:
-    """Return the position block ``[B, 3, 3]`` of the inverse of ``[B, 6, 6]`` information.
+def _position_covariance(inv: FloatArray, info: FloatArray, vfix: BoolArray) -> FloatArray:
+    """Return the position block ``[B, 3, 3]`` of ``inv``, the inverse of the information ``info``.
 
-    For windows with an unobservable velocity it is the inverse of the position block alone
-    (velocity taken as known).
+    For windows with an unobservable velocity it is the inverse of the position block of
+    ``info`` alone (velocity taken as known).
     """
-    cov = inv_info(info)[:, :3, :3]
+    cov = inv[:, :3, :3].copy()
     if vfix.any():
         cov[vfix] = inv_info(info[vfix, :3, :3])
     return np.asarray(cov, dtype=np.float64)
