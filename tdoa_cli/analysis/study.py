@@ -48,7 +48,7 @@ Cost: the solvers take one deployment per call: per deployment, the windows of e
 and of the window lengths of a group (:func:`window_length_groups`, two groups by default) form
 one batch; the snapshot fixes of both groups come from one solver call, the window methods of a
 small batch from one fit (:data:`MERGE_WINDOW_VALUES`), and the simulator computes the channel
-of the kept windows only (``docs/benchmarks.md``, issue 17). Memory: one deployment's windows
+of the kept windows only (``docs/benchmarks.md``, "The default study and where its CPU goes"). Memory: one deployment's windows
 at a time, plus one float per run, method and K, and the bootstrap weights per resampling unit
 (``[n_boot, deployments]`` for the cluster bootstrap, :class:`_Replicates`).
 """

@@ -215,7 +215,7 @@ def _dot1(a: FloatArray, b: FloatArray) -> FloatArray:
     product followed by the sum over the gNB axis (the terms added one gNB after the other,
     the windows' axis being the contiguous one), so the values are the same to the bit
     (tested), at about half the time for the full batches (no ``[K, N, B]`` temporary;
-    ``docs/benchmarks.md``, fourth round). One window, or an input that is not C-contiguous
+    ``docs/benchmarks.md``, the default study). One window, or an input that is not C-contiguous
     (a transposed view such as a window-major ``t``), is summed as before: there NumPy's own
     sum runs over a contiguous axis, pairwise, and einsum's order differs (measured: RSTD
     fixes moved by 2e-11 relative).
@@ -456,7 +456,7 @@ def _prefer_pd(h: FloatArray, a: FloatArray, vfix: BoolArray) -> FloatArray:
 #: a symmetric elimination (:func:`_positive_pivots`, about 10x cheaper than LAPACK's
 #: eigenvalues for the window estimator's full batches), below by the smallest eigenvalue
 #: (cheaper there: the elimination is a fixed number of numpy calls; measured in
-#: ``docs/benchmarks.md``, fourth round).
+#: ``docs/benchmarks.md``, "The default study and where its CPU goes").
 PIVOT_TEST_MIN_BATCH = 32
 
 
