@@ -406,3 +406,48 @@ def test_the_smoothers_recording_on_the_fast_path_equals_the_general_step(kind: 
     assert s_fast == s_slow and nb_fast == nb_slow
     np.testing.assert_array_equal(f_fast.status, f_slow.status)
     _assert_same_track(f_fast, p_fast, f_slow, p_slow)
+
+
+def test_the_batched_transitions_are_those_of_transition_bit_for_bit() -> None:
+    """``rts_smooth`` builds ``F`` and ``Q`` of all its steps at once (``_transitions``): every
+    entry must be the one :func:`track.transition` gives for that step, to the bit. NumPy's
+    array square differs from a float's ``pow`` in the last bit for about one step length in
+    a thousand, so 20 000 seeded lengths would catch a ``dt_s**2`` of the array."""
+    rng = np.random.default_rng(1807)
+    dt = np.concatenate([rng.uniform(0.001, 0.5, 20_000), rng.uniform(0.5, 5.0, 200)])
+    q = rng.uniform(0.1, 20.0, dt.size)
+    f, qm = track._transitions(dt, q)  # noqa: SLF001 - the helper rts_smooth uses
+    for i in range(dt.size):
+        fi, qi = track.transition(float(dt[i]), float(q[i]))
+        assert np.array_equal(f[i], fi) and np.array_equal(qm[i], qi), i
+
+
+def test_rts_smooth_is_the_step_by_step_smoother_bit_for_bit() -> None:
+    """The batched smoother equals the textbook backward recursion written step by step
+    (``F``, ``Q`` from :func:`track.transition`, ``C = P_f F^T P_p^-1``), to the bit, with
+    segments that are not linked, one PSD per step or one for all, and zero means."""
+    rng = np.random.default_rng(1808)
+    for trial in range(24):  # about 10 000 linked steps: ~10 with a last-bit dt**2 trap
+        s = int(rng.integers(2, 800))
+        x = rng.normal(0.0, 50.0, (s, 6)) if trial % 3 else np.zeros((s, 6))
+        # covariances of the size of the process noise, so that a last bit of Q shows
+        a = rng.normal(size=(s, 6, 6)) * rng.uniform(0.001, 0.3, (s, 1, 1))
+        p = a @ a.transpose(0, 2, 1) + 1e-6 * np.eye(6)
+        t = np.cumsum(rng.uniform(0.001, 0.5, s))
+        seg = np.cumsum(rng.random(s) < 0.05)
+        q = rng.uniform(0.1, 20.0, s) if trial % 2 else float(rng.uniform(0.1, 20.0))
+        qa = np.broadcast_to(np.asarray(q, dtype=np.float64), (s,))
+        xs, ps = x.copy(), p.copy()
+        for i in range(s - 2, -1, -1):
+            if seg[i] != seg[i + 1]:
+                continue
+            f, qm = track.transition(float(t[i + 1] - t[i]), float(qa[i]))
+            xp = f @ x[i]
+            pp = f @ p[i] @ f.T + qm
+            c = np.linalg.solve(pp, f @ p[i]).T
+            xs[i] = x[i] + c @ (xs[i + 1] - xp)
+            pi = p[i] + c @ (ps[i + 1] - pp) @ c.T
+            ps[i] = 0.5 * (pi + pi.T)
+        got_x, got_p = track.rts_smooth(t, seg, x, p, q)
+        assert np.array_equal(got_x, xs), trial
+        assert np.array_equal(got_p, ps), trial

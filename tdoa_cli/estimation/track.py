@@ -160,7 +160,9 @@ def _transitions(dt_s: FloatArray, q: FloatArray) -> tuple[FloatArray, FloatArra
     """``F`` and ``Q`` of :func:`transition` for every step ``dt_s`` [L] with PSD ``q`` [L].
 
     The same entries as :func:`transition` (``dt``, ``q dt^3 / 3``, ``q dt^2 / 2``, ``q dt``),
-    ``[L,6,6]`` each, without a Python call per step.
+    ``[L,6,6]`` each, without a Python call per step. The powers are those of Python floats,
+    as in :func:`transition`: NumPy's array ``dt**2`` (a square) differs from the float's
+    ``pow`` in the last bit for about 1 step length in 1000 (tested).
     """
     n = dt_s.shape[0]
     f = np.zeros((n, 6, 6))
@@ -168,8 +170,9 @@ def _transitions(dt_s: FloatArray, q: FloatArray) -> tuple[FloatArray, FloatArra
     d = np.arange(3)
     f[:, np.arange(6), np.arange(6)] = 1.0
     f[:, d, d + 3] = dt_s[:, None]
-    q3 = (q * (dt_s**3 / 3))[:, None]
-    q2 = (q * (dt_s**2 / 2))[:, None]
+    dts = dt_s.tolist()
+    q3 = (q * np.array([v**3 / 3 for v in dts], dtype=np.float64))[:, None]
+    q2 = (q * np.array([v**2 / 2 for v in dts], dtype=np.float64))[:, None]
     qm[:, d, d] = q3
     qm[:, d, d + 3] = q2
     qm[:, d + 3, d] = q2
