@@ -688,7 +688,14 @@ def test_invalid_configurations(kw, msg):
 
 @pytest.mark.slow
 def test_parallel_jobs_give_the_same_result(small_result):
+    """The same table with two worker processes, and the workers have exited when run_study
+    returns: their teardown overlaps the aggregation but is joined inside the call (left to the
+    interpreter's exit, a Ctrl-C there printed a KeyboardInterrupt traceback after the output)."""
+    import multiprocessing
+
+    before = set(multiprocessing.active_children())
     par = ev.run_study(small_config(), jobs=2)
+    assert set(multiprocessing.active_children()) - before == set()
     assert table(par) == table(small_result)
 
 

@@ -1315,13 +1315,15 @@ def _end_pool(pool: Any) -> None:
 
 
 def _pool_results(
-    cfg: StudyConfig, n_dep: int, jobs: int
+    cfg: StudyConfig, n_dep: int, jobs: int, teardown: list[threading.Thread] | None = None
 ) -> Generator[_DeploymentErrors, None, None]:
     """Yield the deployments' results from ``jobs`` local worker processes (``spawn``), as they finish.
 
     When the caller stops early (an exception such as Ctrl-C or the CLI's SIGTERM/SIGHUP stop,
     or a failed deployment) the pending deployments are cancelled and the workers terminated at
     once instead of running the rest of the study; the workers also die with the parent.
+    Once every result is in, the workers are told to exit without waiting for them; the thread
+    that joins them is appended to ``teardown`` (the caller joins it when it is done).
     """
     import multiprocessing
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -1345,8 +1347,13 @@ def _pool_results(
         if finished:
             # every result is in: the workers are told to exit, and the parent aggregates while
             # they tear their interpreters down (0.1-0.4 s of wall time otherwise spent waiting);
-            # the pool's manager thread joins them, and the interpreter joins it at exit
+            # the pool's manager thread joins them, and run_study joins that thread before it
+            # returns: left to the interpreter's exit, a Ctrl-C in that join printed a
+            # KeyboardInterrupt traceback after the command had ended (exit 0)
+            manager = getattr(pool, "_executor_manager_thread", None)
             pool.shutdown(wait=False)
+            if manager is not None and teardown is not None:
+                teardown.append(manager)
         else:
             _end_pool(pool)
 
@@ -1391,6 +1398,7 @@ def run_study(
     n_dep, m = cfg.effective_deployments, cfg.windows_per_deployment
     store = _Store(cfg.runs)
     summ_by_index: dict[int, dict[str, dict[str, float]]] = {}
+    teardown: list[threading.Thread] = []  # threads that join the local pool's exiting workers
     total = n_dep
     if progress is not None:
         progress(0, total)
@@ -1412,7 +1420,7 @@ def run_study(
             collect(_run_deployment(cfg, d), d + 1)
     else:
         # closed at once when collect raises (a signal may land there), not when collected
-        with contextlib.closing(_pool_results(cfg, n_dep, min(jobs, total))) as results:
+        with contextlib.closing(_pool_results(cfg, n_dep, min(jobs, total), teardown)) as results:
             for i, res in enumerate(results):
                 collect(res, i + 1)
     info: dict[str, dict[str, float]] = {}
@@ -1421,6 +1429,8 @@ def run_study(
         keys = sorted({key for p in per for key in p})
         info[sc.name] = {key: float(np.mean([p[key] for p in per if key in p])) for key in keys}
     rows = _aggregate(cfg, methods, store)
+    for thread in teardown:  # the local pool's workers have exited when the study returns
+        thread.join()
     return StudyResult(
         config=cfg,
         rows=rows,
