@@ -410,3 +410,26 @@ def test_einsum_sums_are_the_product_sums_bit_for_bit() -> None:
                 at = np.ascontiguousarray(a.transpose(2, 0, 1)).transpose(1, 2, 0)
                 assert np.array_equal(lsq._dot1(at, c), (at * c).sum(axis=1)), (k, n, b)
                 assert np.array_equal(lsq._dot01(at, c), (at * c).sum(axis=(0, 1))), (k, n, b)
+
+
+def test_the_einsum_probe_tells_a_fused_multiply_add_from_rounded_products() -> None:
+    """``lsq.einsum_is_unfused`` is True for this NumPy's einsum when its sums are the plain
+    ones, and False for an einsum that adds exact products (a fused multiply-add, emulated in
+    extended precision), so such a build falls back to the plain sums."""
+    from tdoa_cli.estimation import lsq
+
+    a = np.random.default_rng(5).normal(size=(3, 8, 64))
+    c = np.random.default_rng(6).normal(size=(3, 8, 64))
+    same = np.array_equal(np.einsum("knb,knb->kb", a, c), (a * c).sum(axis=1))
+    assert lsq.einsum_is_unfused() == lsq.EINSUM_UNFUSED
+    if not same:  # this build fuses: the probe must have seen it
+        assert not lsq.EINSUM_UNFUSED
+    if np.finfo(np.longdouble).nmant < 63:
+        pytest.skip("no extended precision to emulate a fused multiply-add on this platform")
+
+    def fused(spec: str, *ops: np.ndarray) -> np.ndarray:
+        return np.einsum(spec, *(np.asarray(o, dtype=np.longdouble) for o in ops)).astype(
+            np.float64
+        )
+
+    assert not lsq.einsum_is_unfused(fused)

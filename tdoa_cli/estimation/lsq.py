@@ -208,6 +208,36 @@ def data_cost(x: FloatArray, prob: Problem) -> tuple[FloatArray, FloatArray]:
     return np.asarray(c, dtype=np.float64), np.asarray(prob.w.sum(axis=(0, 1)))
 
 
+def einsum_is_unfused(einsum: Callable[..., FloatArray] = np.einsum) -> bool:
+    """Return True if ``einsum`` rounds each product before adding it, as ``(a * b).sum`` does.
+
+    The einsum paths below (:func:`_dot1`, :func:`_evaluate_stacked`) claim the plain sums' bits,
+    which holds only where NumPy's einsum kernels do not fuse the multiply and the add (an FMA:
+    NumPy's NEON kernels on aarch64, some older x86 builds). Probed once at import with every
+    contraction those paths use, on 64 windows (the SIMD loop): ``-1 + (1 + e)(1 - e)`` with
+    ``e = 2^-30`` is 0 with the product rounded first (``1 - e^2`` rounds to 1) and ``-e^2``
+    fused. Where it fuses, the plain sums are used instead (:data:`EINSUM_UNFUSED`).
+    """
+    e = 2.0**-30
+    a = np.empty((1, 2, 64))
+    c = np.empty((1, 2, 64))
+    a[0, 0], a[0, 1] = -1.0, 1.0 + e
+    c[0, 0], c[0, 1] = 1.0, 1.0 - e
+    got = [
+        einsum("knb,knb->kb", a, c),
+        einsum("knb,knb->b", a, c),
+        einsum("kb,kb->b", a[0], c[0]),
+        einsum("kb,pkb->pb", a[0], c),
+        einsum("knb,cknb->ckb", a, c[None]),
+        einsum("pknb,pknb->pkb", a[None], c[None]),
+    ]
+    return all(bool(np.all(np.asarray(g) == 0.0)) for g in got)
+
+
+#: whether this NumPy's einsum gives the plain product sums' bits (:func:`einsum_is_unfused`)
+EINSUM_UNFUSED = einsum_is_unfused()
+
+
 def _dot1(a: FloatArray, b: FloatArray) -> FloatArray:
     """Return ``(a * b).sum(axis=1)`` of ``[K, N, B]`` arrays, ``[K, B]``, without the product array.
 
@@ -220,7 +250,7 @@ def _dot1(a: FloatArray, b: FloatArray) -> FloatArray:
     sum runs over a contiguous axis, pairwise, and einsum's order differs (measured: RSTD
     fixes moved by 2e-11 relative).
     """
-    if a.shape[-1] < 2 or not (a.flags.c_contiguous and b.flags.c_contiguous):
+    if a.shape[-1] < 2 or not (EINSUM_UNFUSED and a.flags.c_contiguous and b.flags.c_contiguous):
         return np.asarray((a * b).sum(axis=1), dtype=np.float64)
     out: FloatArray = np.einsum("knb,knb->kb", a, b)
     return out
@@ -228,7 +258,7 @@ def _dot1(a: FloatArray, b: FloatArray) -> FloatArray:
 
 def _dot0(a: FloatArray, b: FloatArray) -> FloatArray:
     """Return ``(a * b).sum(axis=0)`` of ``[M, B]`` arrays, ``[B]`` (as :func:`_dot1`)."""
-    if a.shape[-1] < 2 or not (a.flags.c_contiguous and b.flags.c_contiguous):
+    if a.shape[-1] < 2 or not (EINSUM_UNFUSED and a.flags.c_contiguous and b.flags.c_contiguous):
         return np.asarray((a * b).sum(axis=0), dtype=np.float64)
     out: FloatArray = np.einsum("kb,kb->b", a, b)
     return out
@@ -236,7 +266,7 @@ def _dot0(a: FloatArray, b: FloatArray) -> FloatArray:
 
 def _dot01(a: FloatArray, b: FloatArray) -> FloatArray:
     """Return ``(a * b).sum(axis=(0, 1))`` of ``[K, N, B]`` arrays, ``[B]`` (as :func:`_dot1`)."""
-    if a.shape[-1] < 2 or not (a.flags.c_contiguous and b.flags.c_contiguous):
+    if a.shape[-1] < 2 or not (EINSUM_UNFUSED and a.flags.c_contiguous and b.flags.c_contiguous):
         return np.asarray((a * b).sum(axis=(0, 1)), dtype=np.float64)
     out: FloatArray = np.einsum("knb,knb->b", a, b)
     return out
@@ -282,7 +312,7 @@ def evaluate(
     information (nearly coplanar gNBs, ``docs/background.md`` §Position bound). Pair problems
     use the Gauss-Newton matrix only (their second-order term has two curvatures per row).
     """
-    if 2 <= x.shape[0] <= SMALL_BATCH and prob.anchors_b is None:
+    if 2 <= x.shape[0] <= SMALL_BATCH and prob.anchors_b is None and EINSUM_UNFUSED:
         return _evaluate_stacked(x, prob, newton)
     s = x.shape[1]
     r, u, d = _geometry(x, prob)
