@@ -470,12 +470,37 @@ def test_random_damage_fast_equals_slow(samples: dict[str, Sample]) -> None:
         seen[ref[0]] += 1
         # the counts of an assembly that ends ok do not depend on where the flushes fall (each
         # is counted per window or per entry as it is added or stacked; a flush only groups the
-        # pending windows): those of two flushes are those of one (a third assembly in one
-        # flush, run before to count, gave the same counts in all 344 two-flush cases here)
+        # pending windows): those of two flushes are those of one
+        # (test_where_the_flushes_fall_does_not_change_the_counts)
         changed_stats += ref[0] == "ok" and bool(ref[2][1] or ref[2][2])
     # the damage reached both outcomes and the counted (not raised) cases
     assert seen["ok"] > 140 and seen["error"] > 45, seen
     assert changed_stats > 140, changed_stats
+
+
+def test_where_the_flushes_fall_does_not_change_the_counts(samples: dict[str, Sample]) -> None:
+    """The premise of the fuzz tests' counts: an assembly that ends ok counts the same damage in
+    one flush as in two (each count is made per window or entry as it is added or stacked; a
+    flush only groups the pending windows), on seeded damaged windows."""
+    rng = np.random.default_rng(20261218)
+    names = sorted(samples)
+    compared = counted = 0
+    for _ in range(150):
+        s = samples[names[int(rng.integers(len(names)))]]
+        ids = [int(v) for v in s.dep.gnb_ids]
+        b = int(rng.integers(2, min(16, len(s.windows)) + 1))
+        start = int(rng.integers(0, len(s.windows) - b + 1))
+        wins = clone(s.windows[start : start + b])
+        truths = clone(s.truths[start : start + b])
+        for _ in range(int(rng.integers(1, 4))):
+            damage_window(rng, wins[int(rng.integers(b))], ids)
+        one = assemble(s.dep, wins, truths, fast=True, flushes=1)
+        two = assemble(s.dep, wins, truths, fast=True, flushes=2)
+        if one[0] == two[0] == "ok":
+            assert one[2] == two[2]
+            compared += 1
+            counted += bool(one[2][1] or one[2][2])
+    assert compared > 40 and counted > 20, (compared, counted)
 
 
 def test_undamaged_windows_mixed_kinds_and_orders(samples: dict[str, Sample]) -> None:
