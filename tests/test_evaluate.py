@@ -699,6 +699,28 @@ def test_parallel_jobs_give_the_same_result(small_result):
     assert table(par) == table(small_result)
 
 
+def test_a_stopped_study_leaves_no_pool_thread_or_worker():
+    """A study stopped mid-way (here by its progress callback; by Ctrl-C or the CLI's SIGTERM in
+    use) has ended its workers and the pool's manager thread when the exception leaves
+    run_study. Left to the interpreter's exit, concurrent.futures' exit hook wakes that thread
+    through a pipe the thread may be closing at that moment (unguarded in Python 3.11), and a
+    stopped ``tdoa evaluate`` printed a threading traceback after its one line."""
+    import multiprocessing
+    import threading
+    from concurrent.futures.process import _ExecutorManagerThread
+
+    def stop(done: int, total: int) -> None:
+        if done >= 1:  # (0, total) comes before the pool starts
+            raise RuntimeError("stop")
+
+    before = set(multiprocessing.active_children())
+    with pytest.raises(RuntimeError, match="stop"):
+        ev.run_study(small_config(), progress=stop, jobs=2)
+    assert set(multiprocessing.active_children()) - before == set()
+    alive = [t for t in threading.enumerate() if isinstance(t, _ExecutorManagerThread)]
+    assert alive == []
+
+
 def test_progress_is_reported():
     calls = []
     ev.run_study(

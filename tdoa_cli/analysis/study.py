@@ -1301,6 +1301,7 @@ def _pool_worker_init(parent_pid: int) -> None:
 def _end_pool(pool: Any) -> None:
     """Cancel the pending deployments and end the workers now (they may be mid-deployment)."""
     processes = list((getattr(pool, "_processes", None) or {}).values())
+    manager = getattr(pool, "_executor_manager_thread", None)
     pool.shutdown(wait=False, cancel_futures=True)
     for proc in processes:
         with contextlib.suppress(OSError, ValueError, AttributeError):
@@ -1312,6 +1313,13 @@ def _end_pool(pool: Any) -> None:
             if proc.is_alive():
                 proc.kill()
                 proc.join()
+    # The pool's manager thread ends once it has seen its workers gone (it closes its wakeup
+    # pipe as it goes). It is joined here, not left to the interpreter's exit: there
+    # concurrent.futures' exit hook wakes it through that pipe without a lock (Python 3.11), and
+    # when the thread was closing the pipe at that moment, a stopped command printed a threading
+    # traceback after its one line.
+    if manager is not None and manager.is_alive():
+        manager.join(_WORKER_TERM_WAIT_S)
 
 
 def _pool_results(
