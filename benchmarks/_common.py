@@ -13,6 +13,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 HERE = Path(__file__).resolve().parent
@@ -165,3 +166,19 @@ def emit(result: dict[str, Any]) -> None:
     """Print a script's figures as one JSON line (read by ``run.py``)."""
     sys.stdout.write(json.dumps(result) + "\n")
     sys.stdout.flush()
+
+
+def load_module(path: Path, name: str) -> ModuleType:
+    """Import the Python file ``path`` as the module ``name`` (e.g. another revision's module).
+
+    Registered in ``sys.modules`` first: dataclasses look their module up by name.
+    """
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, path)
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"cannot load {path}")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod

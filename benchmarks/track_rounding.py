@@ -15,29 +15,20 @@ docs/tracking.md (Speed) records the figures of the general-step change.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import sys
 import time
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import load_module
+
 from tdoa_cli.estimation import track
-from tdoa_cli.estimation.pipeline import PipelineConfig, prepare, tracker_solver_kwargs
+from tdoa_cli.estimation.pipeline import PipelineConfig, prepare, tracker_inputs
 from tdoa_cli.io.logio import open_input
 from tdoa_cli.io.stream import LogSummary, read_segments
-
-
-def _load(path: Path) -> ModuleType:
-    spec = importlib.util.spec_from_file_location("track_against", path)
-    if spec is None or spec.loader is None:
-        raise SystemExit(f"cannot load {path}")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["track_against"] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _run(mod: Any, batches: list[Any], cfg: PipelineConfig, est: str, model: str) -> Any:
@@ -46,9 +37,7 @@ def _run(mod: Any, batches: list[Any], cfg: PipelineConfig, est: str, model: str
     t0 = time.process_time()
 
     def args(dep: Any, b: Any, prep: Any) -> tuple[Any, ...]:
-        pairs = b.pair_cols if b.kind == "pair" else None
-        kw = tracker_solver_kwargs(dep, cfg)
-        return (dep.positions_m, b.kind, prep, b.t_ns, b.ref, kw, pairs, b.truth_pos_m)
+        return tracker_inputs(b, dep, cfg, prep)
 
     if est == "smooth":
         for x in batches:
@@ -77,7 +66,7 @@ def main() -> None:
             assert seg.deployment is not None
             for b in seg.batches:
                 batches.append((seg.deployment, b, prepare(b, seg.deployment, cfg)))
-    other = _load(a.against)
+    other = load_module(a.against, "track_against")
     for est in ("track", "smooth"):
         for model in a.models.split(","):
             old, c_old, t_old = _run(other, batches, cfg, est, model)

@@ -14,28 +14,19 @@ ratio of the medians.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import statistics
 import sys
 import time
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import load_module
+
 from tdoa_cli.estimation import track
-from tdoa_cli.estimation.pipeline import PipelineConfig, prepare, tracker_solver_kwargs
+from tdoa_cli.estimation.pipeline import PipelineConfig, prepare, tracker_inputs
 from tdoa_cli.io.logio import open_input
 from tdoa_cli.io.stream import LogSummary, read_segments
-
-
-def _load(path: Path) -> ModuleType:
-    spec = importlib.util.spec_from_file_location("track_against", path)
-    if spec is None or spec.loader is None:
-        raise SystemExit(f"cannot load {path}")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["track_against"] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _once(mod: Any, batches: list[Any], cfg: PipelineConfig, model: str, truth: bool) -> Any:
@@ -43,16 +34,7 @@ def _once(mod: Any, batches: list[Any], cfg: PipelineConfig, model: str, truth: 
     t0 = time.process_time()
     st = mod.TrackState("track", mod.config_for(model))
     for dep, batch, prep in batches:
-        st.fixes(
-            dep.positions_m,
-            batch.kind,
-            prep,
-            batch.t_ns,
-            batch.ref,
-            tracker_solver_kwargs(dep, cfg),
-            batch.pair_cols if batch.kind == "pair" else None,
-            batch.truth_pos_m if truth else None,
-        )
+        st.fixes(*tracker_inputs(batch, dep, cfg, prep)[:-1], batch.truth_pos_m if truth else None)
     return time.process_time() - t0, st.counts
 
 
@@ -73,7 +55,7 @@ def main() -> None:
                 batches.append((seg.deployment, batch, prepare(batch, seg.deployment, cfg)))
     mods: dict[str, Any] = {"this": track}
     if a.against is not None:
-        mods = {"against": _load(a.against), "this": track}
+        mods = {"against": load_module(a.against, "track_against"), "this": track}
     times: dict[str, list[float]] = {k: [] for k in mods}
     counts: dict[str, Any] = {}
     for _ in range(a.repeat):

@@ -34,7 +34,7 @@ from tdoa_cli.estimation.pipeline import (
     position_bounds,
     prepare,
     run_chain,
-    tracker_solver_kwargs,
+    tracker_inputs,
 )
 from tdoa_cli.estimation.track import ESTIMATORS, TrackState, config_for
 from tdoa_cli.io import foxglove
@@ -780,15 +780,6 @@ def _smoother_pass(source: str, opts: DenoiseOptions, states: Sequence[TrackStat
                 dep = seg.deployment
                 prep = prepare(batch, dep, cfg)
                 for st in states:
-                    st.prepass(
-                        dep.positions_m,
-                        batch.kind,
-                        prep,
-                        batch.t_ns,
-                        batch.ref,
-                        tracker_solver_kwargs(dep, cfg),
-                        batch.pair_cols if batch.kind == "pair" else None,
-                        batch.truth_pos_m,
-                    )
+                    st.prepass(*tracker_inputs(batch, dep, cfg, prep))
     for st in states:
         st.finish()

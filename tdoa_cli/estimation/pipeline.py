@@ -653,16 +653,7 @@ def run_chain(
             if state is not None
             else track.TrackState(chain.estimator, track.config_for(chain.motion_model or None))
         )
-        fixes = st.fixes(
-            dep.positions_m,
-            batch.kind,
-            prep,
-            batch.t_ns,
-            batch.ref,
-            tracker_solver_kwargs(dep, cfg),
-            batch.pair_cols if batch.kind == "pair" else None,
-            batch.truth_pos_m,
-        )
+        fixes = st.fixes(*tracker_inputs(batch, dep, cfg, prep))
         denoised = np.full((b, n), np.nan)
     elif chain.estimator == "window":
         if cfg.clock_bias and batch.kind == "toa":
@@ -937,6 +928,27 @@ def _snapshot_result(
 def tracker_solver_kwargs(dep: Deployment, cfg: PipelineConfig) -> dict[str, Any]:
     """Options of the snapshot fix that starts (and restarts) a track."""
     return {"method": cfg.solver, **cfg.geometry_kwargs(dep), **_solve_kwargs(cfg)}
+
+
+def tracker_inputs(
+    batch: WindowBatch, dep: Deployment, cfg: PipelineConfig, prep: Prepared
+) -> tuple[Any, ...]:
+    """Return the arguments of ``TrackState.fixes`` and ``TrackState.prepass`` for one batch.
+
+    The anchors, the kind, the prepared measurements, the instance times, the RSTD references,
+    the snapshot fix's options (:func:`tracker_solver_kwargs`), the pair columns (pair logs
+    only) and the truth (for the posterior bound; None without one).
+    """
+    return (
+        dep.positions_m,
+        batch.kind,
+        prep,
+        batch.t_ns,
+        batch.ref,
+        tracker_solver_kwargs(dep, cfg),
+        batch.pair_cols if batch.kind == "pair" else None,
+        batch.truth_pos_m,
+    )
 
 
 def rtd_variance_m2(dep: Deployment, cfg: PipelineConfig) -> NDArray[np.float64] | None:

@@ -289,6 +289,24 @@ _U16_U16 = struct.Struct("<HH")
 _U32 = struct.Struct("<I")
 
 
+class _NotExact(Exception):
+    """A field of a chunk record runs past the record (:func:`_chunk_channel` declines it)."""
+
+
+def _prefixed_str(data: bytes, at: int, end: int) -> tuple[str, int]:
+    """Return the u32-length-prefixed UTF-8 string at ``data[at:]`` and the offset after it.
+
+    Raises :class:`_NotExact` when the prefix or the string runs past ``end``.
+    """
+    if at + 4 > end:
+        raise _NotExact
+    (n,) = _U32.unpack_from(data, at)
+    at += 4
+    if at + n > end:
+        raise _NotExact
+    return str(data[at : at + n], "utf-8"), at + n
+
+
 def _chunk_channel(data: bytes, start: int, end: int) -> Channel | None:
     """Return the channel record in ``data[start:end]``, or None unless it is laid out exactly.
 
@@ -302,18 +320,9 @@ def _chunk_channel(data: bytes, start: int, end: int) -> Channel | None:
     if start + 8 > end:
         return None
     cid, sid = _U16_U16.unpack_from(data, start)
-    at = start + 4
-    strings: list[str] = []
     try:
-        for _ in range(2):
-            if at + 4 > end:
-                return None
-            (n,) = _U32.unpack_from(data, at)
-            at += 4
-            if at + n > end:
-                return None
-            strings.append(str(data[at : at + n], "utf-8"))
-            at += n
+        topic, at = _prefixed_str(data, start + 4, end)
+        encoding, at = _prefixed_str(data, at, end)
         if at + 4 > end:
             return None
         (n,) = _U32.unpack_from(data, at)
@@ -321,23 +330,14 @@ def _chunk_channel(data: bytes, start: int, end: int) -> Channel | None:
         stop = at + n
         metadata: dict[str, str] = {}
         while at < stop:
-            pair = []
-            for _ in range(2):
-                if at + 4 > end:
-                    return None
-                (n,) = _U32.unpack_from(data, at)
-                at += 4
-                if at + n > end:
-                    return None
-                pair.append(str(data[at : at + n], "utf-8"))
-                at += n
-            metadata[pair[0]] = pair[1]
-    except UnicodeDecodeError:
+            key, at = _prefixed_str(data, at, end)
+            metadata[key], at = _prefixed_str(data, at, end)
+    except (UnicodeDecodeError, _NotExact):
         return None
     if at != end:
         return None
     return Channel(
-        id=cid, topic=strings[0], message_encoding=strings[1], metadata=metadata, schema_id=sid
+        id=cid, topic=topic, message_encoding=encoding, metadata=metadata, schema_id=sid
     )
 
 
